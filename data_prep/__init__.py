@@ -1,0 +1,1 @@
+"""Offline converters that write training and evaluation shards."""
