@@ -1,0 +1,373 @@
+"""Convention mapping: the fixed rotation between the learned canonical frame and a dataset's.
+
+With ``R = R_cam_obj`` (``x_cam = R @ x_obj``), a prediction expressed in the learned frame and
+the ground truth in the dataset's object frame satisfy
+``x_cam = R_pred @ x_learned = R_gt @ x_dataset``, so ``x_learned = B @ x_dataset`` with
+``B = R_pred^T R_gt = R_learned_dataset``: the difference is a right factor,
+``R_gt ~ R_pred @ B`` (DESIGN section 10; the paper writes the same mapping as a left factor
+because it uses the transposed convention). One ``B`` per category is fitted on a dataset's
+training split and applied to its test predictions with :func:`apply_mapping`.
+
+Fitting (:func:`convention_mapping`) minimises the chordal distance
+``sum_i || R_pred_i @ B - R_gt_i ||_F^2 = const - 2 trace(B^T sum_i R_pred_i^T R_gt_i)``,
+whose minimiser over SO(3) is ``B = proj_SO3(sum_i R_pred_i^T R_gt_i)`` (the chordal L2 mean
+of the per-sample mappings ``A_i = R_pred_i^T R_gt_i``). Wild predictions (a failed PnP, a
+flipped frame) are handled by a one-sample RANSAC over candidate ``A_i`` followed by refits on
+the inliers, so the mean is taken over inliers only.
+
+Symmetric categories (object-side symmetry, see :mod:`lightning_canon.eval.metrics`):
+
+- s in {2, 4}: ``R_gt`` is only known up to ``R_gt @ S_k``, ``S_k = R_y(2 pi k / s)``. The fit
+  alternates between choosing for each sample the equivalent ``R_gt_i @ S_k`` closest to
+  ``R_pred_i @ B`` and re-averaging ``B = proj_SO3(sum_i R_pred_i^T R_gt_i S_k(i))``. The
+  result is defined up to ``B @ S_k`` (every such B scores the same).
+- s = 0 (continuous about up): the metric only compares up axes,
+  ``angle(R_gt_i e_y, R_pred_i B e_y) = angle(u_i, B e_y)`` with ``u_i = R_pred_i^T R_gt_i e_y``
+  the dataset's up axis seen in the learned frame. Wahba's problem on the pairs
+  ``(e_y -> u_i)``, ``min_B sum_i ||u_i - B e_y||^2``, only constrains ``b = B e_y`` and is
+  solved by ``b = normalize(sum_i u_i)``; ``B`` is returned as the smallest rotation taking
+  ``e_y`` to ``b`` (any ``B @ R_y(theta)`` is equally good).
+
+:func:`oracle_cube_mapping` is the research code's protocol: per category, on the TEST set,
+pick the best of the 24 cube rotations. It is tuned on the data it is scored on, so its
+numbers are an ORACLE and must be reported separately from the train-split mapping.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Callable, Mapping, Sequence
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from lightning_canon.eval.metrics import (
+    _vector_angle_deg,
+    accuracy_at,
+    symmetric_rotation_error_deg,
+)
+from lightning_canon.geometry.rotations import geodesic_deg, project_to_so3, rotation_y
+
+__all__ = [
+    "OracleMapping",
+    "apply_category_mappings",
+    "apply_mapping",
+    "convention_mapping",
+    "cube_rotations",
+    "fit_category_mappings",
+    "oracle_cube_mapping",
+]
+
+
+def _check_pairs(R_pred: Tensor, R_gt: Tensor) -> None:
+    for name, R in (("R_pred", R_pred), ("R_gt", R_gt)):
+        if not isinstance(R, Tensor) or R.ndim != 3 or tuple(R.shape[-2:]) != (3, 3):
+            shape = tuple(R.shape) if isinstance(R, Tensor) else type(R).__name__
+            raise ValueError(f"{name} must be a tensor of shape (N, 3, 3), got {shape}")
+    if R_pred.shape != R_gt.shape:
+        raise ValueError(
+            f"R_pred and R_gt must both have shape (N, 3, 3), got {tuple(R_pred.shape)} and "
+            f"{tuple(R_gt.shape)}"
+        )
+    if R_pred.shape[0] == 0:
+        raise ValueError("R_pred and R_gt must hold at least one pair, got N = 0")
+
+
+def apply_mapping(R_pred: Tensor, B: Tensor) -> Tensor:
+    """Express predictions in the dataset's convention: ``R_pred @ B``.
+
+    Args:
+        R_pred: (..., 3, 3) predicted ``R_cam_learned``.
+        B: (3, 3) or broadcastable ``R_learned_dataset``.
+
+    Returns:
+        (..., 3, 3) ``R_cam_dataset`` estimates.
+    """
+    return R_pred @ B.to(R_pred)
+
+
+def cube_rotations(dtype: torch.dtype = torch.float64, device=None) -> Tensor:
+    """The 24 proper rotations of the cube: signed permutation matrices with det +1.
+
+    Args:
+        dtype: Output dtype.
+        device: Output device.
+
+    Returns:
+        (24, 3, 3) rotations, the identity first.
+
+    Example:
+        >>> cube_rotations().shape
+        torch.Size([24, 3, 3])
+    """
+    mats = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            M = torch.zeros(3, 3, dtype=torch.float64)
+            for row, col in enumerate(perm):
+                M[row, col] = signs[row]
+            if torch.det(M) > 0:
+                mats.append(M)
+    return torch.stack(mats).to(dtype=dtype, device=device)
+
+
+def _min_rotation_from_y(b: Tensor) -> Tensor:
+    """Smallest rotation R with ``R @ e_y = b`` for a unit 3-vector b (pi about x if b = -e_y)."""
+    e_y = torch.tensor([0.0, 1.0, 0.0], dtype=b.dtype, device=b.device)
+    axis = torch.linalg.cross(e_y, b, dim=-1)
+    s, c = axis.norm(), torch.dot(e_y, b)
+    if s < 1e-9:
+        if c > 0:
+            return torch.eye(3, dtype=b.dtype, device=b.device)
+        return torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=b.dtype, device=b.device))
+    k = axis / s
+    Kx = torch.zeros(3, 3, dtype=b.dtype, device=b.device)
+    Kx[0, 1], Kx[0, 2], Kx[1, 2] = -k[2], k[1], -k[0]
+    Kx = Kx - Kx.T
+    return torch.eye(3, dtype=b.dtype, device=b.device) + s * Kx + (1 - c) * (Kx @ Kx)
+
+
+def _candidate_indices(n: int, max_candidates: int, generator: torch.Generator) -> Tensor:
+    if n <= max_candidates:
+        return torch.arange(n)
+    return torch.randperm(n, generator=generator)[:max_candidates]
+
+
+def _fit_up_axis(
+    A: Tensor, inlier_deg: float, iterations: int, max_candidates: int, gen: torch.Generator
+) -> Tensor:
+    u = A[:, :, 1]  # (N, 3): u_i = A_i e_y, the dataset up axis in the learned frame
+    cand = u[_candidate_indices(u.shape[0], max_candidates, gen)]  # (C, 3)
+    ang = _vector_angle_deg(cand[:, None, :], u[None, :, :])  # (C, N)
+    scores = (ang < inlier_deg).sum(dim=1)
+    b = cand[int(scores.argmax())]
+    for _ in range(iterations):
+        inl = _vector_angle_deg(u, b[None]) < inlier_deg
+        if int(inl.sum()) == 0:
+            break
+        b_new = torch.nn.functional.normalize(u[inl].sum(dim=0), dim=0)
+        converged = float(_vector_angle_deg(b_new, b)) < 1e-9
+        b = b_new
+        if converged:
+            break
+    return _min_rotation_from_y(b)
+
+
+def _candidate_costs(A_sym: Tensor, cand: Tensor, trim: float, chunk: int = 16) -> Tensor:
+    """Truncated symmetric cost of each candidate B: sum_i min(min_k d(A_i S_k, B), trim).
+
+    Minimising the truncated cost prefers the candidate with most inliers and, among those,
+    the tightest one. Chunked over candidates to bound memory at chunk * N * s matrices.
+    """
+    costs = []
+    for start in range(0, cand.shape[0], chunk):
+        B = cand[start : start + chunk, None, None]  # (c, 1, 1, 3, 3)
+        err = geodesic_deg(A_sym[None], B).min(dim=-1).values  # (c, N)
+        costs.append(err.clamp_max(trim).sum(dim=1))
+    return torch.cat(costs)  # (C,)
+
+
+def convention_mapping(
+    R_pred: Tensor,
+    R_gt: Tensor,
+    symmetry: int = 1,
+    robust: bool = True,
+    inlier_deg: float = 30.0,
+    iterations: int = 10,
+    max_candidates: int = 256,
+    max_score_samples: int = 2048,
+    seed: int = 0,
+) -> Tensor:
+    """Fit B with ``R_gt ~ R_pred @ B`` (chordal mean, symmetry-aware, robust to outliers).
+
+    Without ``robust``: ``B = proj_SO3(sum_i R_pred_i^T R_gt_i)`` for s = 1, ``b =
+    normalize(sum_i u_i)`` for s = 0, and for s in {2, 4} the alternation over all samples,
+    started from the candidate ``A_i`` with the least total symmetric error (a plain
+    chordal mean would average incompatible symmetric copies). With ``robust``: the initial
+    B is the candidate ``A_i`` (or up axis ``u_i``) among up to ``max_candidates``
+    samples with the least truncated cost ``sum_i min(err_i, inlier_deg)`` (most inliers,
+    then tightest); each refit averages over the current inliers only, until B stops moving.
+
+    Args:
+        R_pred: (N, 3, 3) predicted ``R_cam_learned``.
+        R_gt: (N, 3, 3) ground-truth ``R_cam_dataset``.
+        symmetry: The category's symmetry class, one of 0, 1, 2, 4.
+        robust: Trim outliers (RANSAC initialisation + inlier refits).
+        inlier_deg: Inlier threshold on the symmetric error, in degrees.
+        iterations: Maximum number of refits.
+        max_candidates: Samples tried as one-sample hypotheses.
+        max_score_samples: Samples used to score the hypotheses.
+        seed: Seed for subsampling the candidates when N > max_candidates.
+
+    Returns:
+        (3, 3) B in the dtype of ``R_pred``; apply with :func:`apply_mapping`.
+    """
+    _check_pairs(R_pred, R_gt)
+    if symmetry not in (0, 1, 2, 4):
+        raise ValueError(f"symmetry must be one of 0, 1, 2, 4, got {symmetry!r}")
+    dtype = R_pred.dtype
+    R_pred64, R_gt64 = R_pred.double(), R_gt.double()
+    A = R_pred64.transpose(-1, -2) @ R_gt64  # (N, 3, 3): per-sample B estimates
+    gen = torch.Generator().manual_seed(seed)
+    trim = inlier_deg if robust else 360.0  # 360 deg: every sample is an inlier
+
+    if symmetry == 0:
+        if not robust:
+            b = torch.nn.functional.normalize(A[:, :, 1].sum(dim=0), dim=0)
+            return _min_rotation_from_y(b).to(dtype)
+        return _fit_up_axis(A, inlier_deg, iterations, max_candidates, gen).to(dtype)
+
+    steps = torch.arange(symmetry, dtype=torch.float64) * (2 * math.pi / symmetry)
+    S = rotation_y(steps)  # (s, 3, 3)
+    A_sym = A[:, None] @ S  # (N, s, 3, 3): B candidates from sample i and element k
+
+    if symmetry == 1 and not robust:
+        return project_to_so3(A.sum(dim=0)).to(dtype)
+
+    # A_i @ S_k and A_i score the same under the symmetric cost (S is a group), so one
+    # candidate per sample suffices; candidates are scored on a subsample of at most
+    # max_score_samples pairs, the refits below use every pair.
+    cand = A[_candidate_indices(A.shape[0], max_candidates, gen)]  # (C, 3, 3)
+    scored = A_sym[_candidate_indices(A.shape[0], max_score_samples, gen)]  # (N', s, 3, 3)
+    B = cand[int(_candidate_costs(scored, cand, trim).argmin())]
+
+    for _ in range(iterations):
+        err_k = geodesic_deg(A_sym, B)  # (N, s)
+        best_err, best_k = err_k.min(dim=1)
+        inl = best_err < trim
+        if int(inl.sum()) == 0:
+            break
+        chosen = A_sym[torch.arange(A.shape[0]), best_k]  # (N, 3, 3)
+        B_new = project_to_so3(chosen[inl].sum(dim=0))
+        moved = float(geodesic_deg(B_new, B))
+        B = B_new
+        if moved < 1e-9:
+            break
+    return B.to(dtype)
+
+
+class OracleMapping(NamedTuple):
+    """ORACLE convention mapping: chosen on the evaluation set itself (report separately).
+
+    Attributes:
+        B: (3, 3) the chosen cube rotation, ``R_gt ~ R_pred @ B``.
+        index: Its index in :func:`cube_rotations`.
+        median_deg: Median symmetric error after mapping, on the same set.
+        acc30: Acc@30 after mapping, on the same set.
+        criterion: "median" or "acc30", what was optimised.
+    """
+
+    B: Tensor
+    index: int
+    median_deg: float
+    acc30: float
+    criterion: str
+
+
+def oracle_cube_mapping(
+    R_pred: Tensor,
+    R_gt: Tensor,
+    symmetry: Tensor | int = 1,
+    criterion: str = "median",
+) -> OracleMapping:
+    """ORACLE: the cube rotation that best maps predictions to ground truth ON THIS SET.
+
+    The research code's protocol: per category, evaluate ``R_pred @ C`` for each of the 24 cube
+    rotations C and keep the one with the lowest median symmetric error (or highest Acc@30).
+    Because it is tuned on the test set, numbers obtained with it are an upper bound, not a
+    transfer result.
+
+    Args:
+        R_pred: (N, 3, 3) predicted ``R_cam_learned``.
+        R_gt: (N, 3, 3) ground-truth ``R_cam_dataset``.
+        symmetry: Symmetry class, an int or an (N,) integer tensor.
+        criterion: "median" (ties broken by Acc@30) or "acc30" (ties broken by median).
+
+    Returns:
+        An :class:`OracleMapping`.
+    """
+    _check_pairs(R_pred, R_gt)
+    if criterion not in ("median", "acc30"):
+        raise ValueError(f"criterion must be 'median' or 'acc30', got {criterion!r}")
+    cubes = cube_rotations(dtype=R_pred.dtype, device=R_pred.device)  # (24, 3, 3)
+    best = None
+    for index, C in enumerate(cubes):
+        errors = symmetric_rotation_error_deg(R_gt, R_pred @ C, symmetry)
+        errors = torch.nan_to_num(errors.double(), nan=180.0)
+        median, acc30 = float(errors.median()), float(accuracy_at(errors, 30.0))
+        key = (median, -acc30) if criterion == "median" else (-acc30, median)
+        if best is None or key < best[0]:
+            best = (key, index, median, acc30)
+    _, index, median, acc30 = best
+    return OracleMapping(cubes[index], index, median, acc30, criterion)
+
+
+def fit_category_mappings(
+    R_pred: Tensor,
+    R_gt: Tensor,
+    categories: Sequence[str],
+    symmetry_of: Callable[[str], int] | Mapping[str, int],
+    **kwargs,
+) -> dict[str, Tensor]:
+    """One :func:`convention_mapping` per category.
+
+    Args:
+        R_pred: (N, 3, 3) predicted ``R_cam_learned`` (the dataset's training split).
+        R_gt: (N, 3, 3) ground truth.
+        categories: N category names.
+        symmetry_of: Category name -> symmetry class (e.g.
+            :func:`lightning_canon.eval.symmetry.symmetry_of` or its table).
+        **kwargs: Passed to :func:`convention_mapping`.
+
+    Returns:
+        Category name -> (3, 3) B.
+    """
+    _check_pairs(R_pred, R_gt)
+    if len(categories) != R_pred.shape[0]:
+        raise ValueError(
+            f"categories must have N = {R_pred.shape[0]} entries, got {len(categories)}"
+        )
+    lookup = symmetry_of.__getitem__ if isinstance(symmetry_of, Mapping) else symmetry_of
+    mappings = {}
+    for name in sorted(set(categories)):
+        mask = torch.tensor([c == name for c in categories], dtype=torch.bool)
+        mappings[name] = convention_mapping(
+            R_pred[mask], R_gt[mask], symmetry=int(lookup(name)), **kwargs
+        )
+    return mappings
+
+
+def apply_category_mappings(
+    R_pred: Tensor,
+    categories: Sequence[str],
+    mappings: Mapping[str, Tensor],
+    default: Tensor | None = None,
+) -> Tensor:
+    """Apply each sample's category mapping: ``R_pred_i @ B_{c(i)}``.
+
+    Args:
+        R_pred: (N, 3, 3) predictions.
+        categories: N category names.
+        mappings: Category name -> (3, 3) B, e.g. from :func:`fit_category_mappings`.
+        default: B for categories without a mapping; None raises ``KeyError`` for them.
+
+    Returns:
+        (N, 3, 3) mapped predictions.
+    """
+    if R_pred.ndim != 3 or tuple(R_pred.shape[-2:]) != (3, 3):
+        raise ValueError(f"R_pred must have shape (N, 3, 3), got {tuple(R_pred.shape)}")
+    if len(categories) != R_pred.shape[0]:
+        raise ValueError(
+            f"categories must have N = {R_pred.shape[0]} entries, got {len(categories)}"
+        )
+    Bs = []
+    for name in categories:
+        if name in mappings:
+            Bs.append(mappings[name])
+        elif default is not None:
+            Bs.append(default)
+        else:
+            raise KeyError(f"no convention mapping for category {name!r}; pass default=")
+    return R_pred @ torch.stack(Bs).to(R_pred)

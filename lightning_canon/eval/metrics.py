@@ -1,0 +1,332 @@
+"""Rotation metrics: geodesic and symmetry-aware errors, accuracies, per-category summaries.
+
+Conventions:
+
+- ``R = R_cam_obj`` maps object coordinates to camera coordinates, ``x_cam = R @ x_obj``
+  (column vectors, OpenCV camera). The object's up axis is its +y axis, ``e_y = (0, 1, 0)``.
+- A yaw symmetry of the object is a rotation about its own up axis, so it acts on the object
+  side: ``R_cam_obj`` and ``R_cam_obj @ R_y(2 pi k / s)`` describe the same observation.
+  The paper's Evaluation Protocol writes the group element on the left (``S @ R_pred``); for
+  object-to-camera rotations the object-side (right) factor is the one that leaves the object's
+  appearance unchanged (DESIGN section 10), and it is consistent with the continuous case, which
+  compares ``R @ e_y``.
+- Symmetry classes: 1 = none, 2 = 180 deg about up, 4 = 90 deg about up, 0 = continuous about up
+  (the paper's class "infinity"); for 0 only the up axis is compared:
+  ``angle(R_gt @ e_y, R_pred @ e_y)``.
+- Errors are in degrees. A failed prediction should be passed as NaN: summaries count it as
+  a 180 deg error (a miss at every threshold, and it raises the median).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+from torchmetrics import Metric
+from torchmetrics.utilities import dim_zero_cat
+
+from lightning_canon.geometry.rotations import geodesic_deg, rotation_y
+
+__all__ = [
+    "SYMMETRY_CLASSES",
+    "PoseErrorMetric",
+    "accuracy_at",
+    "rotation_error_deg",
+    "summarize",
+    "symmetric_rotation_error_deg",
+    "up_axis_error_deg",
+]
+
+SYMMETRY_CLASSES = (0, 1, 2, 4)
+FAILED_ERROR_DEG = 180.0
+
+
+def _check_rotations(R: Tensor, name: str) -> None:
+    if not isinstance(R, Tensor) or R.ndim < 2 or tuple(R.shape[-2:]) != (3, 3):
+        shape = tuple(R.shape) if isinstance(R, Tensor) else type(R).__name__
+        raise ValueError(f"{name} must be a tensor of shape (..., 3, 3), got {shape}")
+
+
+def rotation_error_deg(R_gt: Tensor, R_pred: Tensor) -> Tensor:
+    """Geodesic angle ``arccos((trace(R_gt^T R_pred) - 1) / 2)`` in degrees, batched.
+
+    Evaluated as ``atan2(|vee(R - R^T)| / 2, (trace(R) - 1) / 2)`` with ``R = R_gt^T R_pred``,
+    which equals the clamped arccos but keeps full precision near 0 and 180 deg and never
+    produces NaN for slightly non-orthonormal inputs.
+
+    Args:
+        R_gt: (..., 3, 3) ground-truth rotations.
+        R_pred: (..., 3, 3) predicted rotations, broadcastable against ``R_gt``.
+
+    Returns:
+        (...) errors in degrees, in [0, 180].
+
+    Example:
+        >>> round(float(rotation_error_deg(torch.eye(3), rotation_y(math.pi / 2))), 6)
+        90.0
+    """
+    _check_rotations(R_gt, "R_gt")
+    _check_rotations(R_pred, "R_pred")
+    return geodesic_deg(R_gt, R_pred)
+
+
+def _vector_angle_deg(a: Tensor, b: Tensor) -> Tensor:
+    """Angle between (..., 3) vectors in degrees, ``atan2(|a x b|, a . b)``."""
+    cross = torch.linalg.cross(a, b, dim=-1).norm(dim=-1)
+    dot = (a * b).sum(dim=-1)
+    return torch.atan2(cross, dot) * (180.0 / math.pi)
+
+
+def up_axis_error_deg(R_gt: Tensor, R_pred: Tensor) -> Tensor:
+    """Angle between the object up axes ``R_gt @ e_y`` and ``R_pred @ e_y``, in degrees.
+
+    The error for continuous yaw symmetry (class 0); ``R @ e_y`` is the second column of R.
+
+    Args:
+        R_gt: (..., 3, 3) ground-truth ``R_cam_obj``.
+        R_pred: (..., 3, 3) predicted ``R_cam_obj``.
+
+    Returns:
+        (...) angles in degrees, in [0, 180].
+    """
+    _check_rotations(R_gt, "R_gt")
+    _check_rotations(R_pred, "R_pred")
+    return _vector_angle_deg(R_gt[..., :, 1], R_pred[..., :, 1])
+
+
+def _symmetry_tensor(symmetry: Tensor | int | Sequence[int], batch_shape, device) -> Tensor:
+    sym = torch.as_tensor(symmetry, device=device)
+    if sym.is_floating_point() or sym.dtype == torch.bool:
+        raise ValueError(f"symmetry must hold integers in {SYMMETRY_CLASSES}, got {sym.dtype}")
+    sym = sym.long()
+    bad = ~((sym == 0) | (sym == 1) | (sym == 2) | (sym == 4))
+    if bool(bad.any()):
+        raise ValueError(
+            f"symmetry must hold values in {SYMMETRY_CLASSES}, got {sorted(set(sym[bad].tolist()))}"
+        )
+    try:
+        return torch.broadcast_to(sym, batch_shape)
+    except RuntimeError as err:
+        raise ValueError(
+            f"symmetry must be a scalar or have shape {tuple(batch_shape)}, got {tuple(sym.shape)}"
+        ) from err
+
+
+def symmetric_rotation_error_deg(
+    R_gt: Tensor, R_pred: Tensor, symmetry: Tensor | int | Sequence[int] = 1
+) -> Tensor:
+    """Symmetry-aware geodesic error in degrees, per sample.
+
+    For class s in {1, 2, 4}: ``min_k d(R_gt @ R_y(2 pi k / s), R_pred)``, k = 0..s-1 (the yaw
+    symmetry acts on the object side, see the module docstring). For s = 0 (continuous about
+    up): ``angle(R_gt @ e_y, R_pred @ e_y)``.
+
+    Args:
+        R_gt: (..., 3, 3) ground-truth ``R_cam_obj``.
+        R_pred: (..., 3, 3) predicted ``R_cam_obj``, same batch shape as ``R_gt``.
+        symmetry: Symmetry class per sample, an int or an integer tensor broadcastable to the
+            batch shape (...), values in {0, 1, 2, 4}.
+
+    Returns:
+        (...) errors in degrees.
+
+    Example:
+        >>> R = rotation_y(math.pi)
+        >>> float(symmetric_rotation_error_deg(torch.eye(3), R, 2)) < 1e-6
+        True
+    """
+    _check_rotations(R_gt, "R_gt")
+    _check_rotations(R_pred, "R_pred")
+    if R_gt.shape != R_pred.shape:
+        raise ValueError(
+            f"R_gt and R_pred must have the same shape (..., 3, 3), got {tuple(R_gt.shape)} "
+            f"and {tuple(R_pred.shape)}"
+        )
+    batch_shape = R_gt.shape[:-2]
+    sym = _symmetry_tensor(symmetry, batch_shape, R_gt.device)
+    quarter_turns = rotation_y(
+        torch.arange(4, dtype=R_gt.dtype, device=R_gt.device) * (math.pi / 2)
+    )  # (4, 3, 3): R_y(k pi / 2)
+    R_gt_sym = R_gt[..., None, :, :] @ quarter_turns  # (..., 4, 3, 3)
+    err_k = geodesic_deg(R_gt_sym, R_pred[..., None, :, :])  # (..., 4)
+    err_none = err_k[..., 0]
+    err_half = torch.minimum(err_k[..., 0], err_k[..., 2])
+    err_quarter = err_k.min(dim=-1).values
+    err_up = up_axis_error_deg(R_gt, R_pred)
+    err = torch.where(sym == 2, err_half, err_none)
+    err = torch.where(sym == 4, err_quarter, err)
+    return torch.where(sym == 0, err_up, err)
+
+
+def _failed_as_worst(errors: Tensor) -> Tensor:
+    errors = torch.as_tensor(errors)
+    if not errors.is_floating_point():
+        errors = errors.double()
+    return torch.nan_to_num(errors, nan=FAILED_ERROR_DEG, posinf=FAILED_ERROR_DEG)
+
+
+def accuracy_at(errors: Tensor, threshold_deg: float) -> Tensor:
+    """Fraction of errors within a threshold, ``mean(errors <= threshold_deg)``.
+
+    NaN errors (failed predictions) count as misses.
+
+    Args:
+        errors: (N,) errors in degrees.
+        threshold_deg: Threshold in degrees (15 and 30 in the paper).
+
+    Returns:
+        Scalar tensor in [0, 1]; NaN for an empty input.
+    """
+    errors = torch.as_tensor(errors)
+    if errors.numel() == 0:
+        return torch.tensor(float("nan"), dtype=torch.float64)
+    hits = _failed_as_worst(errors) <= threshold_deg
+    return hits.double().mean()
+
+
+def _stats(errors: Tensor, thresholds: Sequence[float]) -> dict[str, float]:
+    errors = _failed_as_worst(errors).double()
+    out = {
+        "median": float(errors.median()) if errors.numel() else float("nan"),
+        "count": float(errors.numel()),
+    }
+    for thr in thresholds:
+        out[f"acc{thr:g}"] = float(accuracy_at(errors, thr))
+    return out
+
+
+def summarize(
+    errors: Tensor,
+    categories: Sequence[str] | Tensor,
+    thresholds: Sequence[float] = (15.0, 30.0),
+    category_names: Sequence[str] | None = None,
+) -> dict[str, float]:
+    """Median and Acc@threshold per category, over all samples, and averaged over categories.
+
+    Keys are flat, ``"<group>/<stat>"`` with group ``overall`` (all samples pooled),
+    ``category_mean`` (unweighted mean of the per-category statistics, including the median)
+    or a category name, and stat ``median``, ``acc15``, ``acc30`` (one per threshold, formatted
+    with ``:g``) and ``count``. ``category_mean/count`` is the number of categories. NaN
+    errors count as 180 deg. The median of an even count is the lower middle value (torch).
+
+    Args:
+        errors: (N,) errors in degrees.
+        categories: N category names, or an (N,) integer tensor of category ids.
+        thresholds: Accuracy thresholds in degrees.
+        category_names: Names for integer ids (``category_names[id]``); ids print as
+            strings when None.
+
+    Returns:
+        Flat dict of floats.
+    """
+    errors = torch.as_tensor(errors).reshape(-1)
+    if isinstance(categories, Tensor):
+        if categories.reshape(-1).shape[0] != errors.shape[0]:
+            raise ValueError(
+                f"categories must have shape (N,) = ({errors.shape[0]},), "
+                f"got {tuple(categories.shape)}"
+            )
+        ids = categories.reshape(-1).tolist()
+        if category_names is None:
+            labels = [str(i) for i in ids]
+        else:
+            labels = [category_names[i] for i in ids]
+    else:
+        labels = [str(c) for c in categories]
+        if len(labels) != errors.shape[0]:
+            raise ValueError(
+                f"categories must have N = {errors.shape[0]} entries, got {len(labels)}"
+            )
+
+    out: dict[str, float] = {}
+    for key, value in _stats(errors, thresholds).items():
+        out[f"overall/{key}"] = value
+    per_category: dict[str, dict[str, float]] = {}
+    for name in sorted(set(labels)):
+        mask = torch.tensor([label == name for label in labels], dtype=torch.bool)
+        per_category[name] = _stats(errors[mask], thresholds)
+        for key, value in per_category[name].items():
+            out[f"{name}/{key}"] = value
+    stat_keys = ["median"] + [f"acc{thr:g}" for thr in thresholds]
+    for key in stat_keys:
+        values = [stats[key] for stats in per_category.values()]
+        out[f"category_mean/{key}"] = sum(values) / len(values) if values else float("nan")
+    out["category_mean/count"] = float(len(per_category))
+    return out
+
+
+class PoseErrorMetric(Metric):
+    """Accumulates per-sample rotation errors and category ids; computes :func:`summarize`.
+
+    The states are the concatenated errors and category ids with ``dist_reduce_fx="cat"``, so
+    under DDP every rank's samples are gathered before ``compute`` and the medians are exact.
+
+    Example:
+        >>> metric = PoseErrorMetric(category_names=["car", "mug"])
+        >>> metric.update(torch.tensor([5.0, 40.0]), torch.tensor([0, 1]))
+        >>> metric.compute()["overall/acc30"].item()
+        0.5
+    """
+
+    full_state_update = False
+    higher_is_better = None
+    is_differentiable = False
+
+    def __init__(
+        self,
+        category_names: Sequence[str] | None = None,
+        thresholds: Sequence[float] = (15.0, 30.0),
+        **kwargs,
+    ) -> None:
+        """Create the metric.
+
+        Args:
+            category_names: Names of the integer category ids, used as keys of ``compute``.
+            thresholds: Accuracy thresholds in degrees.
+            **kwargs: Passed to :class:`torchmetrics.Metric`.
+        """
+        super().__init__(**kwargs)
+        self.category_names = list(category_names) if category_names is not None else None
+        self.thresholds = tuple(float(t) for t in thresholds)
+        self.add_state("errors", default=[], dist_reduce_fx="cat")
+        self.add_state("category_ids", default=[], dist_reduce_fx="cat")
+
+    def update(self, errors: Tensor, category_ids: Tensor) -> None:
+        """Add a batch.
+
+        Args:
+            errors: (B,) errors in degrees (NaN for failed predictions).
+            category_ids: (B,) integer category ids.
+        """
+        errors = torch.as_tensor(errors, device=self.device).reshape(-1)
+        category_ids = torch.as_tensor(category_ids, device=self.device).reshape(-1)
+        if errors.shape != category_ids.shape:
+            raise ValueError(
+                f"errors and category_ids must both have shape (B,), got {tuple(errors.shape)} "
+                f"and {tuple(category_ids.shape)}"
+            )
+        if category_ids.is_floating_point():
+            raise ValueError("category_ids must be an integer tensor of shape (B,)")
+        self.errors.append(errors.double())
+        self.category_ids.append(category_ids.long())
+
+    def compute(self) -> dict[str, Tensor]:
+        """Summary over everything accumulated (see :func:`summarize`), as scalar tensors."""
+        errors = dim_zero_cat(self.errors) if self.errors else torch.zeros(0)
+        ids = (
+            dim_zero_cat(self.category_ids)
+            if self.category_ids
+            else torch.zeros(0, dtype=torch.long)
+        )
+        summary = summarize(
+            errors.cpu(),
+            ids.cpu(),
+            thresholds=self.thresholds,
+            category_names=self.category_names,
+        )
+        return {
+            key: torch.tensor(value, dtype=torch.float64, device=self.device)
+            for key, value in summary.items()
+        }

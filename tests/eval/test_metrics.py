@@ -1,0 +1,171 @@
+"""Rotation metrics against hand-computed cases; the torchmetrics class against summarize."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from lightning_canon.eval.metrics import (
+    PoseErrorMetric,
+    accuracy_at,
+    rotation_error_deg,
+    summarize,
+    symmetric_rotation_error_deg,
+    up_axis_error_deg,
+)
+from lightning_canon.eval.symmetry import load_symmetry_table, normalize_category, symmetry_of
+from lightning_canon.geometry.rotations import random_rotation, rotation_x, rotation_y, rotation_z
+
+EYE = torch.eye(3, dtype=torch.float64)
+
+
+def _deg(x: float) -> torch.Tensor:
+    """Angle in radians as a float64 tensor, so the axis rotations are built in float64."""
+    return torch.tensor(math.radians(x), dtype=torch.float64)
+
+
+def test_geodesic_hand_cases() -> None:
+    assert rotation_error_deg(EYE, rotation_y(_deg(90))).item() == pytest.approx(90)
+    assert rotation_error_deg(EYE, EYE).item() == pytest.approx(0, abs=1e-12)
+    assert rotation_error_deg(EYE, rotation_x(_deg(180))).item() == pytest.approx(180)
+    # Slightly non-orthonormal input must not give NaN.
+    assert torch.isfinite(rotation_error_deg(EYE, EYE * (1 + 1e-9)))
+
+
+def test_geodesic_matches_scipy_batched() -> None:
+    g = torch.Generator().manual_seed(0)
+    A = random_rotation(64, generator=g, dtype=torch.float64)
+    B = random_rotation(64, generator=g, dtype=torch.float64)
+    ref = Rotation.from_matrix((A.transpose(-1, -2) @ B).numpy()).magnitude() * 180 / math.pi
+    assert torch.allclose(rotation_error_deg(A, B), torch.from_numpy(ref), atol=1e-8)
+
+
+@pytest.mark.parametrize(
+    ("symmetry", "yaw_deg", "expected"),
+    [
+        (1, 180, 180),
+        (2, 180, 0),
+        (2, 90, 90),
+        (2, 200, 20),
+        (4, 90, 0),
+        (4, 270, 0),
+        (4, 100, 10),
+        (4, 45, 45),
+        (0, 137, 0),
+    ],
+)
+def test_symmetry_about_object_up(symmetry: int, yaw_deg: float, expected: float) -> None:
+    g = torch.Generator().manual_seed(1)
+    R_gt = random_rotation(5, generator=g, dtype=torch.float64)
+    R_pred = R_gt @ rotation_y(_deg(yaw_deg))  # object-side yaw
+    err = symmetric_rotation_error_deg(R_gt, R_pred, symmetry)
+    assert torch.allclose(err, torch.full((5,), float(expected), dtype=torch.float64), atol=1e-6)
+
+
+def test_symmetry_acts_on_object_side_not_camera_side() -> None:
+    R_gt = rotation_x(_deg(60))
+    R_cam_side = rotation_y(_deg(180)) @ R_gt  # camera-side yaw is a real change
+    assert symmetric_rotation_error_deg(R_gt, R_cam_side, 2).item() > 1.0
+
+
+def test_continuous_symmetry_tilt() -> None:
+    R_gt = rotation_z(_deg(20)) @ rotation_y(_deg(70))
+    tilt = rotation_x(_deg(30))
+    R_pred = R_gt @ rotation_y(_deg(-40)) @ tilt @ rotation_y(_deg(123))
+    assert symmetric_rotation_error_deg(R_gt, R_pred, 0).item() == pytest.approx(30)
+    assert up_axis_error_deg(R_gt, R_pred).item() == pytest.approx(30)
+    upside_down = R_gt @ rotation_z(_deg(180))
+    assert symmetric_rotation_error_deg(R_gt, upside_down, 0).item() == pytest.approx(180)
+
+
+def test_mixed_symmetry_tensor() -> None:
+    R_gt = EYE.expand(4, 3, 3)
+    R_pred = rotation_y(torch.full((4,), math.pi, dtype=torch.float64))
+    err = symmetric_rotation_error_deg(R_gt, R_pred, torch.tensor([1, 2, 4, 0]))
+    assert torch.allclose(err, torch.tensor([180.0, 0, 0, 0], dtype=torch.float64), atol=1e-6)
+
+
+def test_symmetric_error_bad_input() -> None:
+    with pytest.raises(ValueError, match="symmetry"):
+        symmetric_rotation_error_deg(EYE, EYE, 3)
+    with pytest.raises(ValueError, match="symmetry"):
+        symmetric_rotation_error_deg(EYE.expand(4, 3, 3), EYE.expand(4, 3, 3), torch.ones(3))
+    with pytest.raises(ValueError, match="R_pred"):
+        symmetric_rotation_error_deg(EYE, torch.eye(4), 1)
+
+
+def test_accuracy_at() -> None:
+    errors = torch.tensor([1.0, 14.0, 15.0, 29.0, 31.0, float("nan")])
+    assert accuracy_at(errors, 15).item() == pytest.approx(3 / 6)
+    assert accuracy_at(errors, 30).item() == pytest.approx(4 / 6)
+
+
+def test_summarize_hand_case() -> None:
+    errors = torch.tensor([5.0, 20.0, 40.0, 10.0, float("nan")])
+    cats = ["car", "car", "car", "mug", "mug"]
+    out = summarize(errors, cats)
+    assert out["overall/count"] == 5
+    assert out["overall/acc15"] == pytest.approx(2 / 5)
+    assert out["overall/acc30"] == pytest.approx(3 / 5)
+    assert out["overall/median"] == pytest.approx(20.0)
+    assert out["car/median"] == pytest.approx(20.0)
+    assert out["car/acc30"] == pytest.approx(2 / 3)
+    assert out["mug/acc15"] == pytest.approx(0.5)
+    assert out["category_mean/acc30"] == pytest.approx((2 / 3 + 1 / 2) / 2)
+    assert out["category_mean/count"] == 2
+
+
+def test_metric_matches_summarize_over_batches() -> None:
+    g = torch.Generator().manual_seed(2)
+    errors = torch.rand(50, generator=g, dtype=torch.float64) * 90
+    ids = torch.randint(0, 3, (50,), generator=g)
+    names = ["car", "bottle", "bench"]
+    metric = PoseErrorMetric(category_names=names)
+    for chunk in range(0, 50, 16):
+        metric.update(errors[chunk : chunk + 16], ids[chunk : chunk + 16])
+    got = metric.compute()
+    ref = summarize(errors, [names[i] for i in ids.tolist()])
+    assert set(got) == set(ref)
+    for key, value in ref.items():
+        assert got[key].item() == pytest.approx(value), key
+    metric.reset()
+    with pytest.raises(ValueError, match="category_ids"):
+        metric.update(torch.zeros(3), torch.zeros(2, dtype=torch.long))
+
+
+def test_symmetry_table() -> None:
+    table = load_symmetry_table()
+    assert all(v in (0, 1, 2, 4) for v in table.values())
+    expected = {"bottle": 0, "bench": 2, "table": 4, "teapot": 1, "car": 1, "mug": 1}
+    for name, cls in expected.items():
+        assert symmetry_of(name) == cls
+    pascal = (
+        "aeroplane bicycle boat bottle bus car chair diningtable motorbike sofa train tvmonitor"
+    )
+    real275 = "bottle bowl camera can laptop mug"
+    objectron = "bike book bottle camera cereal_box chair cup laptop shoe"
+    common3d = (
+        "backpack bench bicycle bus car cellphone chair sofa cup hair_dryer keyboard laptop "
+        "microwave motorbike mouse remote_control suitcase toaster toilet tvmonitor"
+    )
+    for names in (pascal, real275, objectron, common3d):
+        missing = [n for n in names.split() if n not in table]
+        assert not missing
+    assert symmetry_of("Dining Table".replace(" ", "")) == table["diningtable"]
+    assert normalize_category(" Cereal-Box ") == "cereal_box"
+    with pytest.raises(KeyError, match="unknown category"):
+        symmetry_of("definitely_not_a_category")
+    assert symmetry_of("definitely_not_a_category", default=1) == 1
+
+
+def test_symmetry_table_custom_file(tmp_path) -> None:
+    path = tmp_path / "sym.csv"
+    path.write_text("category,symmetry_class\nwidget,4\n")
+    table = load_symmetry_table(path)
+    assert symmetry_of("widget", table=table) == 4
+    path.write_text("category,symmetry_class\nwidget,3\n")
+    with pytest.raises(ValueError, match="symmetry_class"):
+        load_symmetry_table(path)
