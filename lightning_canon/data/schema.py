@@ -13,8 +13,8 @@ member                 decoded as                   meaning
 ``{v:02d}.rgb.jpg``    uint8 (H, W, 3) RGB          view ``v`` (object-centred, with margin)
 ``{v:02d}.mask.png``   uint8 (H, W), 0/255          object mask of view ``v`` (imperfect)
 ``{v:02d}.valid.png``  uint8 (H, W), 0/255          pixels holding real image content
-``K.npy``              float32 (V, 3, 3)            pixel intrinsics of the stored image
-``R_cam_seq.npy``      float32 (V, 3, 3)            world(sequence)-to-camera rotation
+``k.npy``              float32 (V, 3, 3)            pixel intrinsics of the stored image
+``r_cam_seq.npy``      float32 (V, 3, 3)            world(sequence)-to-camera rotation
 ``t_cam_seq.npy``      float32 (V, 3)               world(sequence)-to-camera translation
 ``points.npy``         float32 (P, 3)               sparse point cloud, sequence frame
 ``gt.json``            dict (evaluation only)       :class:`GroundTruth`; never read in training
@@ -27,6 +27,7 @@ at integer + 0.5. The *sequence frame* is the normalised frame: ``x_seq = scale 
 (10th/90th quantiles) of the object cloud has diagonal 1 and ``R_seq_src`` is the PCA (or the
 dataset's own) alignment. Readers that ablate PCA undo ``R_seq_src`` only.
 
+Member names are lower case, so readers that lower-case names (webdataset's default) agree.
 Only ``jpg``, ``png``, ``json`` and ``npy`` (``allow_pickle=False``) members are ever decoded;
 any member whose extension could hold a pickle is refused (:class:`UnsafeShardError`).
 """
@@ -46,8 +47,8 @@ META = "meta.json"
 RGB = "{view:02d}.rgb.jpg"
 MASK = "{view:02d}.mask.png"
 VALID = "{view:02d}.valid.png"
-INTRINSICS = "K.npy"
-ROTATION = "R_cam_seq.npy"
+INTRINSICS = "k.npy"
+ROTATION = "r_cam_seq.npy"
 TRANSLATION = "t_cam_seq.npy"
 POINTS = "points.npy"
 GROUND_TRUTH = "gt.json"
