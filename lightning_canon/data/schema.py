@@ -234,12 +234,14 @@ def decode_member(name: str, data: bytes) -> Any:
         return json.loads(data)
     if ext == "npy":
         return np.load(io.BytesIO(data), allow_pickle=False)
-    from PIL import Image
+    import cv2  # decodes JPEG/PNG several times faster than PIL
 
-    with Image.open(io.BytesIO(data)) as img:
-        if name.endswith(".rgb.jpg") or name.endswith(".rgb.jpeg"):
-            return np.asarray(img.convert("RGB"))
-        return np.asarray(img.convert("L"))
+    buf = np.frombuffer(data, np.uint8)
+    is_rgb = name.endswith((".rgb.jpg", ".rgb.jpeg", ".rgb.png"))
+    img = cv2.imdecode(buf, cv2.IMREAD_COLOR if is_rgb else cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise ValueError(f"shard member {name!r} is not a decodable image")
+    return np.ascontiguousarray(img[..., ::-1]) if is_rgb else img
 
 
 def decode_sample(sample: dict[str, Any], with_ground_truth: bool = False) -> SequenceGroup:

@@ -1,0 +1,390 @@
+"""LightningDataModule over sequence-group shards (training, validation, evaluation loaders).
+
+Training batches: ``groups_per_batch`` groups of ``views_per_group`` stratified views, cropped
+and augmented in the dataloader workers, no ground truth (``gt.json`` is never decoded). Evaluation
+batches: all stored views of each group (or ``views`` stratified ones), deterministic crops with
+``crop_padding``, no augmentation, plus ``R_cam_obj`` and ``symmetry`` from ``gt.json``.
+
+Two values cross into the workers through shared memory created in ``__init__`` (so before any
+worker starts): the global step (:meth:`SequenceGroupDataModule.set_global_step`, read by the
+geometric-augmentation schedule) and the count of skipped corrupt samples
+(:attr:`SequenceGroupDataModule.skipped`, for logging as ``data/skipped``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from lightning_canon.data import schema
+from lightning_canon.data.augment import (
+    GeometricAugmentation,
+    PhotometricAugmentation,
+    SharedStep,
+    sample_crop_params,
+)
+from lightning_canon.data.crops import crop_group, deterministic_params, stratified_view_indices
+from lightning_canon.data.pipeline import Example, GroupStream, SkipCounter, expand_shards
+
+__all__ = [
+    "EvalTransform",
+    "PhotometricBatchTransform",
+    "SequenceGroupDataModule",
+    "TrainTransform",
+]
+
+
+class TrainTransform:
+    """Group -> training example: stratified views, crops, geometric aug once the step allows.
+
+    Args:
+        views_per_group: K.
+        crop_size: S.
+        crop_padding: padding fraction while geometric augmentation is off.
+        num_points: P.
+        step: shared global step; geometric augmentation runs when ``step >= start_step``.
+        start_step: first step with geometric augmentation.
+        geometric: its probabilities and ranges.
+        pca_alignment: False undoes ``meta.R_seq_src`` (no-PCA ablation).
+    """
+
+    def __init__(
+        self,
+        views_per_group: int,
+        crop_size: int,
+        crop_padding: float,
+        num_points: int,
+        step: SharedStep,
+        start_step: int,
+        geometric: GeometricAugmentation | None = None,
+        pca_alignment: bool = True,
+    ) -> None:
+        self.views_per_group = views_per_group
+        self.crop_size = crop_size
+        self.crop_padding = crop_padding
+        self.num_points = num_points
+        self.step = step
+        self.start_step = start_step
+        self.geometric = geometric if geometric is not None else GeometricAugmentation()
+        self.pca_alignment = pca_alignment
+
+    def __call__(self, group: schema.SequenceGroup, rng: np.random.Generator) -> Example:
+        geometric = self.geometric if self.step.get() >= self.start_step else None
+        params = sample_crop_params(
+            rng,
+            group.meta.frame_index,
+            self.views_per_group,
+            self.crop_size,
+            padding=self.crop_padding,
+            geometric=geometric,
+        )
+        return crop_group(
+            group,
+            params,
+            self.crop_size,
+            self.num_points,
+            pca_alignment=self.pca_alignment,
+            rng=rng,
+        )
+
+
+class StratifiedViews:
+    """View selector run before decoding: ``k`` views, one per temporal stratum, jittered."""
+
+    def __init__(self, k: int) -> None:
+        self.k = k
+
+    def __call__(self, meta: schema.SequenceMeta, rng: np.random.Generator) -> np.ndarray:
+        return stratified_view_indices(meta.frame_index, self.k, rng)
+
+
+class EvalTransform:
+    """Group -> evaluation example: deterministic views and crops, ground truth when decoded."""
+
+    def __init__(
+        self,
+        crop_size: int,
+        crop_padding: float,
+        num_points: int,
+        views: str | int = "all",
+        with_ground_truth: bool = True,
+        pca_alignment: bool = True,
+    ) -> None:
+        if views != "all" and not (isinstance(views, int) and views > 0):
+            raise ValueError(f"views must be 'all' or a positive int, got {views!r}")
+        self.crop_size = crop_size
+        self.crop_padding = crop_padding
+        self.num_points = num_points
+        self.views = views
+        self.with_ground_truth = with_ground_truth
+        self.pca_alignment = pca_alignment
+
+    def __call__(self, group: schema.SequenceGroup, rng: np.random.Generator) -> Example:
+        params = deterministic_params(group, self.views, self.crop_padding)
+        return crop_group(
+            group,
+            params,
+            self.crop_size,
+            self.num_points,
+            pca_alignment=self.pca_alignment,
+            with_ground_truth=self.with_ground_truth,
+        )
+
+
+class PhotometricBatchTransform:
+    """Photometric augmentation of a collated batch's images, all B*K views in one kornia call."""
+
+    def __init__(self, augmentation: PhotometricAugmentation | None = None) -> None:
+        self.augmentation = augmentation if augmentation is not None else PhotometricAugmentation()
+
+    def __call__(self, batch: Example, rng: np.random.Generator) -> Example:
+        batch[schema.BATCH_IMAGE] = self.augmentation(
+            batch[schema.BATCH_IMAGE], seed=int(rng.integers(2**62))
+        )
+        return batch
+
+
+class SequenceGroupDataModule(L.LightningDataModule):
+    """Sequence-group shards -> training and evaluation loaders.
+
+    Args:
+        train_shards: training shards: brace pattern, glob, or comma-separated list.
+        val_shards: validation shards (evaluation batches with ground truth), or None.
+        mapping_shards: training-split shards read *with* ground truth, to fit the convention
+            mapping during validation, or None.
+        heldout_shards: held-out shards for ``test``, or None.
+        views_per_group: K, views per training group.
+        groups_per_batch: B, groups per batch (training and evaluation).
+        crop_size: crop side S in pixels.
+        crop_padding: mask-box padding fraction (training before geometric aug, and evaluation).
+        num_points: P, points per group.
+        num_workers: dataloader workers per loader.
+        shuffle_buffer: raw samples in each training worker's shuffle buffer.
+        epoch_groups: groups per training epoch over all ranks (the stream is resampled).
+        geometric_aug_start_step: global step from which geometric augmentation runs.
+        photometric_aug: colour jitter, grayscale and blur on training crops.
+        pca_alignment: keep the PCA-aligned sequence frame; False undoes ``meta.R_seq_src`` on
+            cameras and points (the no-PCA ablation).
+        max_eval_groups: read at most this many groups per evaluation loader, or all.
+        seed: seed of the data streams and augmentation.
+        synthetic: keyword arguments of ``data_prep.synthetic.generate_dataset``; when set and
+            ``train_shards`` matches nothing, ``prepare_data`` generates the synthetic dataset.
+    """
+
+    def __init__(
+        self,
+        train_shards: str,
+        val_shards: str | None = None,
+        mapping_shards: str | None = None,
+        heldout_shards: str | None = None,
+        views_per_group: int = 4,
+        groups_per_batch: int = 8,
+        crop_size: int = 64,
+        crop_padding: float = 0.1,
+        num_points: int = 256,
+        num_workers: int = 2,
+        shuffle_buffer: int = 256,
+        epoch_groups: int = 2048,
+        geometric_aug_start_step: int = 7500,
+        photometric_aug: bool = True,
+        pca_alignment: bool = True,
+        max_eval_groups: int | None = None,
+        seed: int = 0,
+        synthetic: dict[str, Any] | None = None,
+    ) -> None:
+        super().__init__()
+        for name, value in [
+            ("views_per_group", views_per_group),
+            ("groups_per_batch", groups_per_batch),
+            ("crop_size", crop_size),
+            ("num_points", num_points),
+            ("epoch_groups", epoch_groups),
+        ]:
+            if value < 1:
+                raise ValueError(f"{name} must be >= 1, got {value}")
+        if num_workers < 0:
+            raise ValueError(f"num_workers must be >= 0, got {num_workers}")
+        self.train_shards = train_shards
+        self.val_shards = val_shards
+        self.mapping_shards = mapping_shards
+        self.heldout_shards = heldout_shards
+        self.views_per_group = views_per_group
+        self.groups_per_batch = groups_per_batch
+        self.crop_size = crop_size
+        self.crop_padding = crop_padding
+        self.num_points = num_points
+        self.num_workers = num_workers
+        self.shuffle_buffer = shuffle_buffer
+        self.epoch_groups = epoch_groups
+        self.geometric_aug_start_step = geometric_aug_start_step
+        self.photometric_aug = photometric_aug
+        self.pca_alignment = pca_alignment
+        self.max_eval_groups = max_eval_groups
+        self.seed = seed
+        self.synthetic = synthetic
+        # Shared with the workers; must exist before any DataLoader starts its workers.
+        self._global_step = SharedStep(0)
+        self._skip_counter = SkipCounter()
+        self._shards: dict[str, list[str]] = {}
+
+    # -- shared state ----------------------------------------------------------------------------
+
+    def set_global_step(self, step: int) -> None:
+        """Publish the trainer's global step to the augmentation running in the workers."""
+        self._global_step.set(step)
+
+    @property
+    def global_step(self) -> int:
+        return self._global_step.get()
+
+    @property
+    def skipped(self) -> int:
+        """Samples skipped as corrupt so far, summed over all workers of all loaders (this rank)."""
+        return self._skip_counter.value
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"global_step": self.global_step}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.set_global_step(int(state_dict.get("global_step", 0)))
+
+    # -- set-up ----------------------------------------------------------------------------------
+
+    def prepare_data(self) -> None:
+        """Generate the synthetic dataset when configured and the training shards are missing."""
+        if self.synthetic is None:
+            return
+        try:
+            expand_shards(self.train_shards)
+        except FileNotFoundError:
+            from data_prep.synthetic import generate_dataset  # only the demo path needs it
+
+            generate_dataset(**self.synthetic)
+
+    def setup(self, stage: str | None = None) -> None:
+        """Resolve the shard patterns the stage needs; a missing or empty one is an error here."""
+        wanted = {
+            "fit": ["train", "val", "mapping"],
+            "validate": ["val", "mapping"],
+            "test": ["heldout"],
+            "predict": ["heldout"],
+        }.get(stage or "", ["train", "val", "mapping", "heldout"])
+        patterns = {
+            "train": self.train_shards,
+            "val": self.val_shards,
+            "mapping": self.mapping_shards,
+            "heldout": self.heldout_shards,
+        }
+        for name in wanted:
+            if patterns[name] is not None and name not in self._shards:
+                try:
+                    self._shards[name] = expand_shards(patterns[name])
+                except FileNotFoundError as exn:
+                    raise FileNotFoundError(f"{name}_shards: {exn}") from exn
+
+    def _resolved(self, name: str) -> list[str]:
+        if name not in self._shards:
+            self.setup(None if name == "heldout" else "fit")
+        if name not in self._shards:
+            raise ValueError(f"{name}_shards is not configured")
+        return self._shards[name]
+
+    # -- loaders ---------------------------------------------------------------------------------
+
+    def _world_size(self) -> int:
+        trainer = getattr(self, "trainer", None)
+        return int(trainer.world_size) if trainer is not None else 1
+
+    def train_dataloader(self) -> DataLoader:
+        """Infinite resampled stream cut into epochs of ``epoch_groups`` groups (over all ranks)."""
+        readers = max(1, self.num_workers)
+        batches_per_rank = math.ceil(
+            self.epoch_groups / (self.groups_per_batch * self._world_size())
+        )
+        transform = TrainTransform(
+            self.views_per_group,
+            self.crop_size,
+            self.crop_padding,
+            self.num_points,
+            self._global_step,
+            self.geometric_aug_start_step,
+            pca_alignment=self.pca_alignment,
+        )
+        stream = GroupStream(
+            self._resolved("train"),
+            transform,
+            self.groups_per_batch,
+            resampled=True,
+            epoch_batches=math.ceil(batches_per_rank / readers),
+            num_workers=self.num_workers,
+            shuffle_buffer=self.shuffle_buffer,
+            batch_transform=PhotometricBatchTransform() if self.photometric_aug else None,
+            seed=self.seed,
+            skip_counter=self._skip_counter,
+            # decode only the K views used; the transform then keeps all K of them
+            select_views=StratifiedViews(self.views_per_group),
+        )
+        return self._loader(stream, persistent=True)
+
+    def eval_dataloader(
+        self, shards: str, with_ground_truth: bool = True, views: str | int = "all"
+    ) -> DataLoader:
+        """One deterministic pass over ``shards`` (a pattern as ``train_shards``), no augmentation.
+
+        Args:
+            shards: brace pattern, glob or comma list.
+            with_ground_truth: add ``R_cam_obj`` and ``symmetry`` (from ``gt.json``).
+            views: ``"all"`` stored views per group, or ``k`` stratified (middle-of-stratum) views.
+        """
+        transform = EvalTransform(
+            self.crop_size,
+            self.crop_padding,
+            self.num_points,
+            views,
+            with_ground_truth,
+            self.pca_alignment,
+        )
+        stream = GroupStream(
+            expand_shards(shards),
+            transform,
+            self.groups_per_batch,
+            with_ground_truth=with_ground_truth,
+            max_groups=self.max_eval_groups,
+            seed=self.seed,
+            skip_counter=self._skip_counter,
+        )
+        return self._loader(stream, persistent=False)
+
+    @property
+    def val_loader_names(self) -> list[str]:
+        """Names of :meth:`val_dataloader`'s loaders in order (``dataloader_idx`` -> name)."""
+        return [
+            n
+            for n, s in [("mapping", self.mapping_shards), ("val", self.val_shards)]
+            if s is not None
+        ]
+
+    def val_dataloader(self) -> list[DataLoader]:
+        """``[mapping loader, val loader]`` (those configured, see :attr:`val_loader_names`)."""
+        shards = {"mapping": self.mapping_shards, "val": self.val_shards}
+        return [self.eval_dataloader(shards[name]) for name in self.val_loader_names]
+
+    def test_dataloader(self) -> DataLoader:
+        """Held-out shards, evaluation batches with ground truth."""
+        if self.heldout_shards is None:
+            raise ValueError("heldout_shards is not configured")
+        return self.eval_dataloader(self.heldout_shards)
+
+    def _loader(self, stream: GroupStream, persistent: bool) -> DataLoader:
+        return DataLoader(
+            stream,
+            batch_size=None,  # the stream collates in the workers
+            num_workers=self.num_workers,
+            persistent_workers=persistent and self.num_workers > 0,
+            pin_memory=torch.cuda.is_available(),
+        )

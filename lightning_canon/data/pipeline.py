@@ -1,0 +1,400 @@
+"""Reading sequence-group shards with webdataset: shard lists, splitting, skipping, batching.
+
+Stream of one reader (one DataLoader worker of one rank)::
+
+    shard urls --(split or resample)--> tar members --(group by key)--> raw sample
+        --(shuffle raw bytes)--> schema.decode_sample --> transform(group, rng) --> example
+        --(collate B examples)--> batch_transform(batch, rng) --> batch
+
+* **Training** (``resampled=True``): ``wds.ResampledShards`` draws shards with replacement, seeded
+  per (seed, rank, worker), an infinite stream; each ``iter()`` yields the next ``epoch_batches``
+  batches of that same stream (the stream and its shuffle buffer survive epochs in persistent
+  workers). ``gt.json`` members are dropped while the tar is read, so ground truth is never
+  decoded, nor even held in memory.
+* **Evaluation** (``resampled=False``): every group exactly once over all ranks and workers.
+  Partition ``p = rank * num_workers + worker`` of ``n = world_size * num_workers`` reads shards
+  ``p, p + n, ...`` (:func:`partition_shards`) when there are at least ``n`` shards; otherwise,
+  or when ``max_groups`` is set, every partition reads all shards in order and keeps the raw
+  samples ``j`` with ``j % n == p`` (and ``j < max_groups``).
+* **Safety**: :func:`lightning_canon.data.schema.decode_sample` refuses pickles and unknown types
+  (:class:`~lightning_canon.data.schema.UnsafeShardError` propagates: a shard holding one is
+  refused). A corrupt member (bad JPEG, truncated tar, missing member) skips that sample or the
+  rest of that shard with a :class:`CorruptSampleWarning`, counted in a :class:`SkipCounter`
+  shared by all workers.
+"""
+
+from __future__ import annotations
+
+import glob
+import io
+import json
+import multiprocessing as mp
+import os
+import random
+import warnings
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+import webdataset as wds
+from torch.utils.data import IterableDataset
+
+from lightning_canon.data import schema
+
+__all__ = [
+    "CorruptSampleWarning",
+    "GroupStream",
+    "SkipCounter",
+    "collate_examples",
+    "expand_shards",
+    "partition_shards",
+    "subset_views",
+]
+
+Example = dict[str, Any]
+ViewSelector = Callable[[schema.SequenceMeta, np.random.Generator], np.ndarray]
+Transform = Callable[[schema.SequenceGroup, np.random.Generator], Example]
+BatchTransform = Callable[[Example, np.random.Generator], Example]
+
+#: consecutive failures after which a stream gives up (something systematic, not a bad member)
+MAX_CONSECUTIVE_SKIPS = 200
+
+
+class CorruptSampleWarning(UserWarning):
+    """A shard member or sample could not be read or decoded and was skipped."""
+
+
+class SkipCounter:
+    """Count of skipped samples, shared by the main process and its dataloader workers.
+
+    A ``multiprocessing.Value`` created in the main process before the workers start; workers
+    increment it, the training loop reads :attr:`value` (e.g. to log ``data/skipped``).
+    """
+
+    def __init__(self) -> None:
+        self._value = mp.get_context().Value("q", 0)
+
+    def add(self, n: int = 1) -> None:
+        with self._value.get_lock():
+            self._value.value += n
+
+    @property
+    def value(self) -> int:
+        return int(self._value.value)
+
+
+def expand_shards(spec: str | Sequence[str]) -> list[str]:
+    """Shard spec -> sorted list of existing shard files.
+
+    ``spec`` is a list of paths or a string of comma-separated parts; each part may use brace
+    notation (``dir/train-{000000..000009}.tar``) and glob wildcards (``dir/train-*.tar``).
+
+    Raises:
+        FileNotFoundError: naming the pattern, when it is empty or matches no existing file.
+    """
+    parts = [spec] if isinstance(spec, str) else list(spec)
+    parts = [p.strip() for part in parts for p in str(part).split(",") if p.strip()]
+    if not parts:
+        raise FileNotFoundError(
+            f"empty shard pattern {spec!r}: give shard paths, a brace pattern or a glob"
+        )
+    found: list[str] = []
+    for part in parts:
+        for path in wds.shardlists.expand_urls(os.path.expanduser(part)):
+            found.extend(
+                sorted(glob.glob(path))
+                if glob.has_magic(path)
+                else [path]
+                if os.path.isfile(path)
+                else []
+            )
+    if not found:
+        raise FileNotFoundError(f"shard pattern {spec!r} matches no existing file")
+    return sorted(dict.fromkeys(found))
+
+
+def partition_shards(
+    shards: Sequence[str], rank: int, world_size: int, worker: int, num_workers: int
+) -> list[str]:
+    """Shards of reader (rank, worker): every ``n``-th shard from ``p``.
+
+    ``p = rank * num_workers + worker``, ``n = world_size * num_workers``.
+
+    The partitions are disjoint and cover ``shards``; it is ``wds.split_by_node`` followed by
+    ``wds.split_by_worker`` up to the order of interleaving.
+    """
+    if not (0 <= rank < world_size and 0 <= worker < num_workers):
+        raise ValueError(
+            "need 0 <= rank < world_size and 0 <= worker < num_workers, "
+            f"got {rank}/{world_size}, {worker}/{num_workers}"
+        )
+    p, n = rank * num_workers + worker, world_size * num_workers
+    return list(shards[p::n])
+
+
+def collate_examples(examples: Sequence[Example]) -> Example:
+    """Stack examples into a batch: tensors on a new dim 0, strings as lists, ints as int64."""
+    if not examples:
+        raise ValueError("cannot collate an empty list of examples")
+    batch: Example = {}
+    for key, first in examples[0].items():
+        values = [ex[key] for ex in examples]
+        if isinstance(first, torch.Tensor):
+            shapes = {tuple(v.shape) for v in values}
+            if len(shapes) > 1:
+                raise ValueError(
+                    f"cannot collate {key!r}: shapes differ across groups {sorted(shapes)}"
+                )
+            batch[key] = torch.stack(values)
+        elif isinstance(first, (bool, int, np.integer)):
+            batch[key] = torch.tensor(values, dtype=torch.int64)
+        else:
+            batch[key] = list(values)
+    return batch
+
+
+def subset_views(sample: dict[str, Any], views: Sequence[int]) -> dict[str, Any]:
+    """Raw sample restricted to stored ``views`` (renumbered 0..K-1 in the given order).
+
+    Only ``meta.json`` and the small per-view arrays are decoded and re-encoded; images stay raw
+    bytes, so :func:`~lightning_canon.data.schema.decode_sample` then decodes only the K views
+    used instead of all V. Every member name is checked for safety first, so dropping views can
+    never hide a pickle.
+    """
+    for name in sample:
+        if not name.startswith("__"):
+            schema.check_member_safe(name)
+    meta = schema.decode_member(schema.META, sample[schema.META])
+    views = [int(v) for v in views]
+    out = {k: v for k, v in sample.items() if k.startswith("__") or k == schema.POINTS}
+    meta["num_views"] = len(views)
+    meta["frame_index"] = [meta["frame_index"][v] for v in views]
+    out[schema.META] = json.dumps(meta).encode()
+    for new, old in enumerate(views):
+        for template in (schema.RGB, schema.MASK, schema.VALID):
+            if template.format(view=old) in sample:
+                out[template.format(view=new)] = sample[template.format(view=old)]
+    for name in (schema.INTRINSICS, schema.ROTATION, schema.TRANSLATION):
+        arr = schema.decode_member(name, sample[name])[views]
+        buf = io.BytesIO()
+        np.save(buf, np.ascontiguousarray(arr), allow_pickle=False)
+        out[name] = buf.getvalue()
+    if schema.GROUND_TRUTH in sample:
+        gt = schema.decode_member(schema.GROUND_TRUTH, sample[schema.GROUND_TRUTH])
+        gt["R_cam_obj"] = [gt["R_cam_obj"][v] for v in views]
+        out[schema.GROUND_TRUTH] = json.dumps(gt).encode()
+    return out
+
+
+def _raw_shuffle(samples: Iterator[dict], bufsize: int, rng: random.Random) -> Iterator[dict]:
+    """Shuffle buffer: starts yielding after ``bufsize // 8`` samples, grows to ``bufsize``."""
+    if bufsize <= 1:
+        yield from samples
+        return
+    initial = max(1, bufsize // 8)
+    buf: list[dict] = []
+    for sample in samples:
+        buf.append(sample)
+        if len(buf) < bufsize:
+            nxt = next(samples, None)  # grow the buffer while yielding
+            if nxt is not None:
+                buf.append(nxt)
+        if len(buf) < initial:
+            continue
+        i = rng.randrange(len(buf))
+        buf[i], buf[-1] = buf[-1], buf[i]
+        yield buf.pop()
+    rng.shuffle(buf)
+    yield from buf
+
+
+class GroupStream(IterableDataset):
+    """Iterable of collated sequence-group batches read from webdataset shards.
+
+    Args:
+        shards: shard paths (already expanded, see :func:`expand_shards`).
+        transform: ``(group, rng) -> example`` (crops; see :mod:`lightning_canon.data.crops`).
+        batch_size: groups per batch B.
+        resampled: infinite training stream (``wds.ResampledShards``) instead of one pass.
+        with_ground_truth: decode ``gt.json``; otherwise it is dropped while reading the tar.
+        epoch_batches: batches per ``iter()`` *per reader* for a resampled stream.
+        num_workers: DataLoader workers (for ``len()``: ``epoch_batches * max(1, num_workers)``).
+        shuffle_buffer: raw samples held in the shuffle buffer (0 = no shuffling).
+        batch_transform: ``(batch, rng) -> batch`` run on each collated batch (photometric aug).
+        max_groups: evaluation only, read at most this many groups in total (the first ones).
+        seed: run seed; reader streams are seeded from (seed, rank, worker).
+        skip_counter: shared counter of skipped samples (a new one by default).
+        drop_last: drop a last incomplete batch (never matters for the resampled stream).
+        select_views: ``(meta, rng) -> view indices`` chosen before decoding (only those views
+            are decoded and passed to ``transform``, in that order), or None for all views.
+    """
+
+    def __init__(
+        self,
+        shards: Sequence[str],
+        transform: Transform,
+        batch_size: int,
+        *,
+        resampled: bool = False,
+        with_ground_truth: bool = False,
+        epoch_batches: int | None = None,
+        num_workers: int = 0,
+        shuffle_buffer: int = 0,
+        batch_transform: BatchTransform | None = None,
+        max_groups: int | None = None,
+        seed: int = 0,
+        skip_counter: SkipCounter | None = None,
+        drop_last: bool = False,
+        select_views: ViewSelector | None = None,
+    ) -> None:
+        super().__init__()
+        if not shards:
+            raise ValueError("GroupStream needs at least one shard")
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if resampled and (epoch_batches is None or epoch_batches < 1):
+            raise ValueError(f"a resampled stream needs epoch_batches >= 1, got {epoch_batches}")
+        self.shards = list(shards)
+        self.transform = transform
+        self.batch_size = batch_size
+        self.resampled = resampled
+        self.with_ground_truth = with_ground_truth
+        self.epoch_batches = epoch_batches
+        self.num_workers = num_workers
+        self.shuffle_buffer = shuffle_buffer
+        self.batch_transform = batch_transform
+        self.max_groups = max_groups
+        self.seed = seed
+        self.skip_counter = skip_counter if skip_counter is not None else SkipCounter()
+        self.drop_last = drop_last
+        self.select_views = select_views
+        self._stream: Iterator[Example] | None = None
+        self._passes = 0
+
+    def __len__(self) -> int:
+        if not self.resampled:
+            raise TypeError("an evaluation GroupStream has no length (one pass over its shards)")
+        return int(self.epoch_batches) * max(1, self.num_workers)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_stream"] = None  # a running generator stays in its process
+        return state
+
+    # -- reading -------------------------------------------------------------------------------
+
+    def _skip(self, what: str, exn: BaseException) -> None:
+        self.skip_counter.add(1)
+        warnings.warn(
+            f"skipped {what}: {type(exn).__name__}: {exn}", CorruptSampleWarning, stacklevel=2
+        )
+
+    def _tar_handler(self, exn: BaseException) -> bool:
+        if isinstance(exn, schema.UnsafeShardError):
+            raise exn
+        self._skip("unreadable shard data", exn)
+        return True
+
+    def _select_member(self, name: str) -> bool:
+        return self.with_ground_truth or not name.endswith("." + schema.GROUND_TRUTH)
+
+    def _raw_samples(self, urls: Iterator[dict]) -> Iterator[dict]:
+        # As wds.tarfile_samples, but keeping the case of member names: the schema's "K.npy" and
+        # "R_cam_seq.npy" would otherwise become "k.npy" and "r_cam_seq.npy".
+        streams = wds.tariterators.url_opener(urls, handler=self._tar_handler)
+        files = wds.tariterators.tar_file_expander(
+            streams, handler=self._tar_handler, select_files=self._select_member
+        )
+        return wds.tariterators.group_by_keys(files, lcase=False, handler=self._tar_handler)
+
+    def _groups(self, raw: Iterator[dict], rng: np.random.Generator) -> Iterator[Example]:
+        consecutive = 0
+        for sample in raw:
+            try:
+                if not self.with_ground_truth:
+                    sample.pop(schema.GROUND_TRUTH, None)
+                if self.select_views is not None:
+                    meta = schema.SequenceMeta.from_dict(
+                        schema.decode_member(schema.META, sample[schema.META])
+                    )
+                    sample = subset_views(sample, self.select_views(meta, rng))
+                group = schema.decode_sample(sample, with_ground_truth=self.with_ground_truth)
+                example = self.transform(group, rng)
+            except schema.UnsafeShardError:
+                raise
+            except Exception as exn:  # corrupt or malformed sample: skip and count, never crash
+                consecutive += 1
+                self._skip(f"sample {sample.get('__key__')!r} of {sample.get('__url__')!r}", exn)
+                if consecutive >= MAX_CONSECUTIVE_SKIPS:
+                    raise RuntimeError(
+                        f"{consecutive} consecutive samples failed to decode; last error: {exn!r}"
+                    ) from exn
+                continue
+            consecutive = 0
+            yield example
+
+    def _batches(self, examples: Iterator[Example], rng: np.random.Generator) -> Iterator[Example]:
+        buf: list[Example] = []
+        for example in examples:
+            buf.append(example)
+            if len(buf) == self.batch_size:
+                yield self._finish(buf, rng)
+                buf = []
+        if buf and not self.drop_last:
+            yield self._finish(buf, rng)
+
+    def _finish(self, examples: list[Example], rng: np.random.Generator) -> Example:
+        batch = collate_examples(examples)
+        return self.batch_transform(batch, rng) if self.batch_transform is not None else batch
+
+    def _reader_setup(self) -> tuple[int, int, int, int]:
+        if torch.utils.data.get_worker_info() is not None:
+            # Many small ops per sample: threads inside each worker only oversubscribe the cores.
+            torch.set_num_threads(1)
+            import cv2
+
+            cv2.setNumThreads(1)
+        return wds.utils.pytorch_worker_info()
+
+    def _training_stream(self) -> Iterator[Example]:
+        rank, _, worker, _ = self._reader_setup()
+        seeds = [self.seed, rank, worker]
+        rng = np.random.default_rng(seeds)
+        shuffle_rng = random.Random(int(rng.integers(2**63)))
+        urls = iter(wds.ResampledShards(self.shards, seed=self.seed, deterministic=True))
+        raw = _raw_shuffle(self._raw_samples(urls), self.shuffle_buffer, shuffle_rng)
+        return self._batches(self._groups(raw, rng), rng)
+
+    def _evaluation_stream(self) -> Iterator[Example]:
+        rank, world_size, worker, num_workers = self._reader_setup()
+        p, n = rank * num_workers + worker, world_size * num_workers
+        rng = np.random.default_rng([self.seed, rank, worker, self._passes])
+        self._passes += 1
+        if self.max_groups is None and len(self.shards) >= n:
+            mine = partition_shards(self.shards, rank, world_size, worker, num_workers)
+            raw = self._raw_samples(iter([{"url": u} for u in mine]))
+        else:
+            every = self._raw_samples(iter([{"url": u} for u in self.shards]))
+            limit = self.max_groups if self.max_groups is not None else float("inf")
+            raw = (s for j, s in enumerate(_take_while_below(every, limit)) if j % n == p)
+        return self._batches(self._groups(raw, rng), rng)
+
+    def __iter__(self) -> Iterator[Example]:
+        if not self.resampled:
+            yield from self._evaluation_stream()
+            return
+        if self._stream is None:
+            self._stream = self._training_stream()
+        for _ in range(int(self.epoch_batches)):
+            batch = next(self._stream, None)
+            if batch is None:
+                return
+            yield batch
+
+
+def _take_while_below(samples: Iterator[dict], limit: float) -> Iterator[dict]:
+    for j, sample in enumerate(samples):
+        if j >= limit:
+            return
+        yield sample

@@ -1,0 +1,180 @@
+"""SequenceGroupDataModule: batch keys, evaluation loaders, seeds, step in workers, errors."""
+
+import sys
+import types
+from pathlib import Path
+
+import pytest
+import torch
+
+from lightning_canon.data import schema
+from lightning_canon.data.augment import GeometricAugmentation
+from lightning_canon.data.datamodule import SequenceGroupDataModule
+
+sys.path.insert(0, str(Path(__file__).parent))  # pytest's importlib mode: reach the shard helpers
+from test_crops import fraction_in_mask  # noqa: E402
+from test_pipeline import write_shards  # noqa: E402
+
+TRAIN_KEYS = {
+    schema.BATCH_IMAGE,
+    schema.BATCH_MASK,
+    schema.BATCH_VALID,
+    schema.BATCH_K,
+    schema.BATCH_R,
+    schema.BATCH_T,
+    schema.BATCH_POINTS,
+    schema.BATCH_CATEGORY,
+    schema.BATCH_SEQUENCE,
+}
+
+
+@pytest.fixture(scope="module")
+def shard_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("shards")
+    write_shards(d, "train", shards=2, groups_per_shard=4, V=6, size=64, P=120)
+    write_shards(d, "val", shards=1, groups_per_shard=3, V=5, size=64, P=120)
+    return d
+
+
+def make_dm(shard_dir, **kw):
+    args = dict(
+        train_shards=str(shard_dir / "train-{000000..000001}.tar"),
+        val_shards=str(shard_dir / "val-*.tar"),
+        mapping_shards=str(shard_dir / "train-*.tar"),
+        views_per_group=3,
+        groups_per_batch=2,
+        crop_size=32,
+        num_points=50,
+        num_workers=0,
+        shuffle_buffer=4,
+        epoch_groups=6,
+    )
+    args.update(kw)
+    dm = SequenceGroupDataModule(**args)
+    dm.setup("fit")
+    return dm
+
+
+def test_training_batch_has_schema_keys_and_no_ground_truth(shard_dir):
+    dm = make_dm(shard_dir)
+    loader = dm.train_dataloader()
+    batches = list(loader)
+    assert len(loader) == 3 and len(batches) == 3
+    batch = batches[0]
+    assert set(batch) == TRAIN_KEYS and not set(batch) & schema.GROUND_TRUTH_BATCH_KEYS
+    assert (
+        batch[schema.BATCH_IMAGE].shape == (2, 3, 3, 32, 32)
+        and batch[schema.BATCH_IMAGE].dtype == torch.float32
+    )
+    assert (
+        batch[schema.BATCH_MASK].shape == (2, 3, 32, 32)
+        and batch[schema.BATCH_VALID].dtype == torch.bool
+    )
+    assert batch[schema.BATCH_K].shape == (2, 3, 3, 3) and batch[schema.BATCH_T].shape == (2, 3, 3)
+    assert batch[schema.BATCH_POINTS].shape == (2, 50, 3)
+    assert batch[schema.BATCH_CATEGORY] == ["mug", "mug"] and len(batch[schema.BATCH_SEQUENCE]) == 2
+
+
+def test_validation_loaders_are_evaluation_batches(shard_dir):
+    dm = make_dm(shard_dir, max_eval_groups=3)
+    assert dm.val_loader_names == ["mapping", "val"]
+    mapping, val = dm.val_dataloader()
+    val_batches = list(val)
+    assert [b[schema.BATCH_IMAGE].shape[:2] for b in val_batches] == [
+        (2, 5),
+        (1, 5),
+    ]  # all stored views
+    assert set(val_batches[0]) == TRAIN_KEYS | schema.GROUND_TRUTH_BATCH_KEYS
+    assert val_batches[0][schema.BATCH_R_GT].shape == (2, 5, 3, 3)
+    assert val_batches[0][schema.BATCH_SYMMETRY].dtype == torch.int64
+    assert sum(len(b[schema.BATCH_SEQUENCE]) for b in mapping) == 3  # max_eval_groups
+    again = list(dm.val_dataloader()[1])  # deterministic
+    assert torch.equal(again[0][schema.BATCH_IMAGE], val_batches[0][schema.BATCH_IMAGE])
+    ev = next(
+        iter(dm.eval_dataloader(str(shard_dir / "val-*.tar"), with_ground_truth=False, views=2))
+    )
+    assert ev[schema.BATCH_IMAGE].shape[1] == 2 and schema.BATCH_R_GT not in ev
+
+
+def test_same_seed_same_batches_with_workers(shard_dir):
+    def first_batches(seed):
+        dm = make_dm(
+            shard_dir, seed=seed, num_workers=2, epoch_groups=8, geometric_aug_start_step=0
+        )
+        return list(dm.train_dataloader())
+
+    a, b, c = first_batches(0), first_batches(0), first_batches(1)
+    assert len(a) == 4
+    for x, y in zip(a, b, strict=True):
+        assert x[schema.BATCH_SEQUENCE] == y[schema.BATCH_SEQUENCE]
+        for key in (
+            schema.BATCH_IMAGE,
+            schema.BATCH_K,
+            schema.BATCH_R,
+            schema.BATCH_VALID,
+            schema.BATCH_POINTS,
+        ):
+            assert torch.equal(x[key], y[key]), key
+    assert not all(
+        torch.equal(x[schema.BATCH_IMAGE], z[schema.BATCH_IMAGE]) for x, z in zip(a, c, strict=True)
+    )
+
+
+def test_global_step_reaches_persistent_workers_and_survives_resume(shard_dir):
+    dm = make_dm(shard_dir, num_workers=1, photometric_aug=False, geometric_aug_start_step=50)
+    loader = dm.train_dataloader()
+    loader.dataset.transform.geometric = GeometricAugmentation(
+        occlusion_p=1.0
+    )  # visible in `valid`
+    assert all(b[schema.BATCH_VALID].all() for b in loader)  # step 0: no geometric aug
+    dm.set_global_step(50)  # what the schedule callback does each step
+    assert all(
+        not b[schema.BATCH_VALID].all(dim=(2, 3)).any() for b in loader
+    )  # same worker, now on
+    state = dm.state_dict()
+    resumed = make_dm(shard_dir)
+    resumed.load_state_dict(state)
+    assert resumed.global_step == 50
+
+
+def test_missing_or_empty_patterns_fail_at_setup(tmp_path, shard_dir):
+    dm = SequenceGroupDataModule(train_shards=str(tmp_path / "none-{000000..000003}.tar"))
+    with pytest.raises(FileNotFoundError, match=r"train_shards.*none-"):
+        dm.setup("fit")
+    dm = SequenceGroupDataModule(train_shards=str(shard_dir / "train-*.tar"), val_shards=" ")
+    with pytest.raises(FileNotFoundError, match="val_shards: empty shard pattern"):
+        dm.setup("fit")
+
+
+def test_prepare_data_generates_synthetic_when_missing(tmp_path, monkeypatch):
+    calls = []
+
+    def generate_dataset(out_dir, **kw):
+        calls.append(kw)
+        write_shards(out_dir, "train", shards=1, groups_per_shard=2, V=4, size=32, P=20)
+        return {}
+
+    monkeypatch.setitem(
+        sys.modules, "data_prep.synthetic", types.SimpleNamespace(generate_dataset=generate_dataset)
+    )
+    out = tmp_path / "synth"
+    dm = SequenceGroupDataModule(
+        train_shards=str(out / "train-*.tar"),
+        synthetic={"out_dir": str(out), "sequences": 2},
+        num_workers=0,
+        groups_per_batch=2,
+        epoch_groups=2,
+    )
+    dm.prepare_data()
+    dm.prepare_data()  # shards exist now: not generated again
+    dm.setup("fit")
+    assert len(calls) == 1 and calls[0] == {"sequences": 2}
+    assert next(iter(dm.train_dataloader()))[schema.BATCH_IMAGE].shape[:2] == (2, 4)
+
+
+def test_geometric_augmentation_consistent_through_the_loader(shard_dir):
+    dm = make_dm(shard_dir, geometric_aug_start_step=0, epoch_groups=8)
+    for batch in dm.train_dataloader():
+        for g in range(len(batch[schema.BATCH_SEQUENCE])):
+            example = {k: v[g] for k, v in batch.items()}
+            assert (fraction_in_mask(example) >= 0.9).all()
