@@ -1,0 +1,154 @@
+"""Benchmark: batched RANSAC Wahba against the per-sequence Python loop of the same algorithm.
+
+The problem mimics one training batch of the per-sequence alignment (DESIGN section 7):
+``groups`` sequences x ``views`` views x ``size`` x ``size`` feature pixels, about half of the
+pixels visible (the rest zero weight, as padding), entropy-like weights in [0, 1], 3 degrees of
+noise and 40% outliers (random directions, lower weights).
+
+Timed, each as the median of ``repeats`` runs after one warm-up run:
+
+- ``batched``: :func:`ransac_wahba`, all groups and hypotheses at once;
+- ``loop``: :func:`ransac_wahba_loop`, the reference that loops over sequences and hypotheses in
+  Python (the research-code structure), same maths and same random draws;
+- ``group_loop``: :func:`ransac_wahba` called once per sequence (batched over hypotheses only),
+  for context: it shows how much comes from batching the groups alone.
+
+Usage: ``python benchmarks/bench_wahba.py [--threads T] [--repeats R]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import time
+from collections.abc import Callable
+
+import torch
+
+from lightning_canon.geometry.rotations import geodesic_deg, random_rotation
+from lightning_canon.geometry.wahba import ransac_wahba, ransac_wahba_loop
+
+
+def make_alignment_problem(
+    groups: int,
+    views: int,
+    size: int,
+    outlier_ratio: float = 0.4,
+    noise_deg: float = 3.0,
+    seed: int = 0,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Synthetic alignment pairs in fp32.
+
+    Returns:
+        src (G, N, 3) unit directions in the sequence frame, dst (G, N, 3) matched unit
+        directions in the cube frame (``dst ≈ R_cube_seq @ src`` for inliers), weights (G, N)
+        (zero off the object), R_cube_seq (G, 3, 3); N = views * size * size.
+    """
+    g = torch.Generator().manual_seed(seed)
+    N = views * size * size
+    R = random_rotation(groups, generator=g, dtype=torch.float32)
+    # each view sees a hemisphere of the cube around its own viewing direction
+    view_dir = torch.randn(groups, views, 1, 3, generator=g)
+    view_dir = view_dir / view_dir.norm(dim=-1, keepdim=True)
+    src = torch.randn(groups, views, size * size, 3, generator=g)
+    src = src / src.norm(dim=-1, keepdim=True)
+    src = torch.where((src * view_dir).sum(-1, keepdim=True) < 0, -src, src)
+    src = src.reshape(groups, N, 3)
+    dst = src @ R.transpose(1, 2)
+    dst = dst + torch.randn(groups, N, 3, generator=g) * math.radians(noise_deg) / math.sqrt(2)
+    outlier = torch.rand(groups, N, generator=g) < outlier_ratio
+    rnd = torch.randn(groups, N, 3, generator=g)
+    dst = torch.where(outlier[..., None], rnd, dst)
+    dst = dst / dst.norm(dim=-1, keepdim=True)
+    # object mask: a disc covering ~half of each view's pixels
+    yy, xx = torch.meshgrid(torch.arange(size), torch.arange(size), indexing="ij")
+    r2 = ((yy + 0.5 - size / 2) ** 2 + (xx + 0.5 - size / 2) ** 2) / (size / 2) ** 2
+    visible = (r2 < 0.64).reshape(1, 1, -1).expand(groups, views, -1).reshape(groups, N)
+    conf = torch.rand(groups, N, generator=g) ** 0.5  # (1 - H / log M)^2 stand-in
+    conf = torch.where(outlier, 0.5 * conf, conf)
+    weights = torch.where(visible, conf, torch.zeros_like(conf))
+    return src, dst, weights, R
+
+
+def _median_time(fn: Callable[[], object], repeats: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def bench_ransac_wahba(
+    groups: int = 8, views: int = 4, size: int = 64, repeats: int = 5, seed: int = 0
+) -> dict[str, float]:
+    """Time batched vs looped RANSAC Wahba on one synthetic batch.
+
+    Returns:
+        dict with ``batched_s``, ``loop_s``, ``group_loop_s`` (medians, seconds), ``speedup``
+        (loop / batched), ``speedup_vs_group_loop``, ``max_err_deg`` and ``loop_max_diff_deg``
+        (batched vs loop rotations, same seed), ``groups``, ``points``, ``threads``.
+    """
+    src, dst, w, R = make_alignment_problem(groups, views, size, seed=seed)
+
+    def batched():
+        return ransac_wahba(src, dst, w, generator=torch.Generator().manual_seed(seed))
+
+    def loop():
+        return ransac_wahba_loop(src, dst, w, generator=torch.Generator().manual_seed(seed))
+
+    def group_loop():
+        gen = torch.Generator().manual_seed(seed)
+        return [
+            ransac_wahba(src[i : i + 1], dst[i : i + 1], w[i : i + 1], generator=gen)
+            for i in range(groups)
+        ]
+
+    t_batched = _median_time(batched, repeats)
+    t_loop = _median_time(loop, repeats)
+    t_group = _median_time(group_loop, repeats)
+    a, b = batched(), loop()
+    return {
+        "batched_s": t_batched,
+        "loop_s": t_loop,
+        "group_loop_s": t_group,
+        "speedup": t_loop / t_batched,
+        "speedup_vs_group_loop": t_group / t_batched,
+        "max_err_deg": float(geodesic_deg(a.R.double(), R.double()).max()),
+        "loop_max_diff_deg": float(geodesic_deg(a.R.double(), b.R.double()).max()),
+        "groups": float(groups),
+        "points": float(src.shape[1]),
+        "threads": float(torch.get_num_threads()),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--groups", type=int, default=8)
+    parser.add_argument("--views", type=int, default=4)
+    parser.add_argument("--size", type=int, default=64)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
+    args = parser.parse_args()
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    r = bench_ransac_wahba(args.groups, args.views, args.size, args.repeats)
+    print(
+        f"G={int(r['groups'])} N={int(r['points'])} threads={int(r['threads'])} "
+        f"(100 hypotheses, 4-point samples, 25 deg, 3 refinement steps)"
+    )
+    print(f"batched ransac_wahba      median {r['batched_s'] * 1e3:9.1f} ms")
+    print(f"loop over seqs and hyps   median {r['loop_s'] * 1e3:9.1f} ms")
+    print(f"loop over seqs (batched)  median {r['group_loop_s'] * 1e3:9.1f} ms")
+    print(f"speed-up vs loop          {r['speedup']:9.1f}x")
+    print(f"speed-up vs seq loop      {r['speedup_vs_group_loop']:9.1f}x")
+    print(
+        f"max error {r['max_err_deg']:.3f} deg; batched vs loop max difference "
+        f"{r['loop_max_diff_deg']:.2e} deg"
+    )
+
+
+if __name__ == "__main__":
+    main()

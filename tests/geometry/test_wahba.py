@@ -1,0 +1,250 @@
+"""Tests for weighted Wahba and batched RANSAC Wahba (known answers in float64)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from lightning_canon.geometry.rotations import geodesic_deg, random_rotation
+from lightning_canon.geometry.wahba import (
+    _sample_by_weight,
+    ransac_wahba,
+    ransac_wahba_loop,
+    weighted_wahba,
+)
+
+
+def _unit(x: torch.Tensor) -> torch.Tensor:
+    return x / x.norm(dim=-1, keepdim=True)
+
+
+def _problem(
+    groups: int,
+    points: int,
+    outlier_ratio: float = 0.0,
+    noise_deg: float = 0.0,
+    seed: int = 0,
+    dtype: torch.dtype = torch.float64,
+):
+    """Unit src, dst = R src (+ noise), a fraction replaced by random unit vectors."""
+    g = torch.Generator().manual_seed(seed)
+    R = random_rotation(groups, generator=g, dtype=dtype)
+    src = _unit(torch.randn(groups, points, 3, generator=g, dtype=dtype))
+    dst = src @ R.transpose(1, 2)
+    noise = torch.randn(groups, points, 3, generator=g, dtype=dtype)
+    dst = _unit(dst + noise * math.radians(noise_deg) / math.sqrt(2.0))
+    outlier = torch.rand(groups, points, generator=g, dtype=dtype) < outlier_ratio
+    rnd = _unit(torch.randn(groups, points, 3, generator=g, dtype=dtype))
+    dst = torch.where(outlier[..., None], rnd, dst)
+    weights = 0.1 + torch.rand(groups, points, generator=g, dtype=dtype)
+    return src, dst, weights, R
+
+
+# ------------------------------------------------------------------------------ weighted_wahba
+
+
+def test_weighted_wahba_matches_scipy_align_vectors():
+    src, dst, w, _ = _problem(5, 30, outlier_ratio=0.3, noise_deg=10.0, seed=1)
+    res = weighted_wahba(src, dst, w)
+    assert res.ok.all()
+    for g in range(5):
+        # scipy: align_vectors(a, b, weights) minimises sum w |a_i - C b_i|^2, so a=dst, b=src.
+        C, _ = Rotation.align_vectors(dst[g].numpy(), src[g].numpy(), weights=w[g].numpy())
+        expected = torch.from_numpy(C.as_matrix())
+        torch.testing.assert_close(res.R[g], expected, atol=1e-10, rtol=0)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_weighted_wahba_exact_recovery(dtype):
+    src, dst, w, R = _problem(8, 50, seed=2, dtype=dtype)
+    scale = 3.0  # points need not be unit: a common scale does not change R
+    res = weighted_wahba(scale * src, scale * dst, w)
+    tol = 1e-4 if dtype == torch.float32 else 1e-10
+    assert res.ok.all()
+    assert res.R.dtype == dtype
+    torch.testing.assert_close(res.R, R, atol=tol, rtol=0)
+    torch.testing.assert_close(
+        torch.linalg.det(res.R), torch.ones(8, dtype=dtype), atol=tol, rtol=0
+    )
+
+
+def test_weighted_wahba_reflection_is_fixed_to_a_rotation():
+    # dst is a mirror image of src: the unconstrained orthogonal fit is a reflection.
+    src, _, w, _ = _problem(4, 40, seed=3)
+    dst = src * torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64)
+    res = weighted_wahba(src, dst, w)
+    torch.testing.assert_close(
+        torch.linalg.det(res.R), torch.ones(4, dtype=torch.float64), atol=1e-10, rtol=0
+    )
+    for g in range(4):
+        C, _ = Rotation.align_vectors(dst[g].numpy(), src[g].numpy(), weights=w[g].numpy())
+        torch.testing.assert_close(res.R[g], torch.from_numpy(C.as_matrix()), atol=1e-8, rtol=0)
+
+
+def test_weighted_wahba_two_directions_suffice():
+    R = random_rotation(1, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    src = torch.tensor([[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]], dtype=torch.float64)
+    res = weighted_wahba(src, src @ R.transpose(1, 2), torch.ones(1, 2, dtype=torch.float64))
+    assert res.ok.all()
+    torch.testing.assert_close(res.R, R, atol=1e-12, rtol=0)
+
+
+def test_weighted_wahba_degenerate_inputs_give_identity_and_not_ok():
+    d = torch.float64
+    G, N = 6, 10
+    src, dst, w, _ = _problem(G, N, seed=5)
+    w = w.clone()
+    src, dst = src.clone(), dst.clone()
+    w[0] = 0.0  # all-zero weights
+    src[1, 3, 0] = math.nan  # non-finite used point
+    axis = torch.tensor([0.0, 0.0, 1.0], dtype=d)
+    src[2] = axis * torch.linspace(-1.0, 2.0, N, dtype=d)[:, None]  # collinear
+    src[3] = axis  # all identical
+    dst[3] = torch.tensor([1.0, 0.0, 0.0], dtype=d)
+    w[4, 2] = -1.0  # negative weight
+    dst[5, 1] = math.inf
+    eye = torch.eye(3, dtype=d).expand(G, 3, 3)
+    res = weighted_wahba(src, dst, w)
+    assert not res.ok.any()
+    assert torch.isfinite(res.R).all()
+    torch.testing.assert_close(res.R, eye)
+
+
+def test_weighted_wahba_overflow_gives_identity_not_an_error():
+    src = torch.full((1, 5, 3), 1e30)
+    res = weighted_wahba(src, src, torch.ones(1, 5))  # B overflows float32 to inf
+    assert not res.ok.any()
+    torch.testing.assert_close(res.R[0], torch.eye(3))
+
+
+def test_weighted_wahba_zero_weight_points_are_ignored_even_if_nan():
+    src, dst, w, R = _problem(3, 20, seed=6)
+    pad = torch.full((3, 7, 3), math.nan, dtype=torch.float64)
+    res = weighted_wahba(
+        torch.cat([src, pad], 1),
+        torch.cat([dst, pad], 1),
+        torch.cat([w, torch.zeros(3, 7, dtype=torch.float64)], 1),
+    )
+    assert res.ok.all()
+    torch.testing.assert_close(res.R, R, atol=1e-10, rtol=0)
+
+
+def test_weighted_wahba_shape_errors():
+    x = torch.zeros(2, 5, 3)
+    with pytest.raises(ValueError, match="src"):
+        weighted_wahba(torch.zeros(5, 3), x, torch.ones(2, 5))
+    with pytest.raises(ValueError, match="dst"):
+        weighted_wahba(x, torch.zeros(2, 4, 3), torch.ones(2, 5))
+    with pytest.raises(ValueError, match="weights"):
+        weighted_wahba(x, x, torch.ones(2, 4))
+
+
+# -------------------------------------------------------------------------------- ransac_wahba
+
+
+def test_sampling_is_by_weight_without_replacement():
+    w = torch.tensor([[1.0, 0.0, 2.0, 3.0, 0.0]], dtype=torch.float64)
+    idx = _sample_by_weight(w, 40000, 2, torch.Generator().manual_seed(0))[0]  # (I, 2)
+    assert (idx[:, 0] != idx[:, 1]).all()
+    assert not ((idx == 1) | (idx == 4)).any()
+    W = w.sum()
+    for i, j in ((0, 2), (0, 3), (2, 3)):
+        wi, wj = w[0, i], w[0, j]
+        exact = wi / W * wj / (W - wi) + wj / W * wi / (W - wj)
+        freq = ((idx == i).any(-1) & (idx == j).any(-1)).double().mean()
+        assert abs(freq - exact) < 0.01, (i, j, freq, exact)
+
+
+def test_ransac_recovers_planted_rotation_with_half_outliers():
+    src, dst, w, R = _problem(16, 4000, outlier_ratio=0.5, noise_deg=1.0, seed=7)
+    res = ransac_wahba(src, dst, w, generator=torch.Generator().manual_seed(0))
+    err = geodesic_deg(res.R, R)
+    assert res.ok.all()
+    # DESIGN section 7: with local refinement <= 0.3 deg (measured here: max 0.22, median 0.15;
+    # the remaining error is the pull of the ~5% of random outliers inside the 25 deg cone).
+    assert err.max() < 0.3, err
+    assert ((res.inlier_ratio > 0.45) & (res.inlier_ratio < 0.6)).all()
+    assert torch.isfinite(res.mean_cosine).all()
+
+
+def test_ransac_refinement_improves_on_single_refit_and_converges():
+    src, dst, w, R = _problem(16, 4000, outlier_ratio=0.5, noise_deg=1.0, seed=8)
+    err, converged = {}, {}
+    for steps in (0, 10):
+        gen = torch.Generator().manual_seed(1)
+        res = ransac_wahba(src, dst, w, refine_steps=steps, generator=gen)
+        err[steps], converged[steps] = geodesic_deg(res.R, R), res.converged
+    # measured: single refit median 0.75 deg (DESIGN: 0.4-1.3), refined max 0.19 deg
+    assert err[0].median() > 0.4
+    assert err[10].max() < 0.3
+    assert converged[10].all()
+
+
+def test_ransac_batched_matches_loop_reference():
+    src, dst, w, _ = _problem(3, 300, outlier_ratio=0.4, noise_deg=2.0, seed=9)
+    w[1, 150:] = 0.0  # padding in one group
+    kwargs = dict(iterations=15, refine_steps=2)
+    a = ransac_wahba(src, dst, w, generator=torch.Generator().manual_seed(5), **kwargs)
+    b = ransac_wahba_loop(src, dst, w, generator=torch.Generator().manual_seed(5), **kwargs)
+    torch.testing.assert_close(a.R, b.R, atol=1e-10, rtol=0)
+    assert torch.equal(a.inliers, b.inliers)
+    assert torch.equal(a.ok, b.ok)
+    assert torch.equal(a.converged, b.converged)
+    torch.testing.assert_close(a.inlier_ratio, b.inlier_ratio)
+    torch.testing.assert_close(a.mean_cosine, b.mean_cosine)
+
+
+def test_ransac_padded_points_are_ignored():
+    src, dst, w, R = _problem(4, 400, outlier_ratio=0.3, noise_deg=1.0, seed=10)
+    pad = torch.full((4, 100, 3), math.nan, dtype=torch.float64)
+    padded = ransac_wahba(
+        torch.cat([src, pad], 1),
+        torch.cat([dst, pad], 1),
+        torch.cat([w, torch.zeros(4, 100, dtype=torch.float64)], 1),
+        generator=torch.Generator().manual_seed(2),
+    )
+    plain = ransac_wahba(src, dst, w, generator=torch.Generator().manual_seed(2))
+    torch.testing.assert_close(padded.R, plain.R, atol=1e-12, rtol=0)
+    torch.testing.assert_close(padded.inlier_ratio, plain.inlier_ratio)
+    assert not padded.inliers[:, 400:].any()
+
+
+def test_ransac_degenerate_groups_fall_back_without_nan():
+    src, dst, w, R = _problem(4, 50, outlier_ratio=0.2, seed=11)
+    w = w.clone()
+    w[0] = 0.0  # nothing at all
+    w[1, 3:] = 0.0  # three points only: global solution, but not ok
+    src = src.clone()
+    src[2, 0, 1] = math.nan  # invalid input
+    res = ransac_wahba(src, dst, w, generator=torch.Generator().manual_seed(3))
+    assert res.ok.tolist() == [False, False, False, True]
+    assert torch.isfinite(res.R).all() and torch.isfinite(res.inlier_ratio).all()
+    eye = torch.eye(3, dtype=torch.float64)
+    torch.testing.assert_close(res.R[0], eye)
+    torch.testing.assert_close(res.R[2], eye)
+    torch.testing.assert_close(res.R[1], weighted_wahba(src[1:2], dst[1:2], w[1:2]).R[0])
+    assert geodesic_deg(res.R[3:], R[3:]).max() < 1e-6
+
+
+def test_ransac_float32_and_reproducible():
+    src, dst, w, R = _problem(
+        4, 500, outlier_ratio=0.5, noise_deg=1.0, seed=12, dtype=torch.float32
+    )
+    a = ransac_wahba(src, dst, w, generator=torch.Generator().manual_seed(4))
+    b = ransac_wahba(src, dst, w, generator=torch.Generator().manual_seed(4))
+    assert a.R.dtype == torch.float32
+    assert torch.equal(a.R, b.R)
+    assert geodesic_deg(a.R.double(), R.double()).max() < 1.0
+
+
+def test_ransac_argument_errors():
+    src, dst, w, _ = _problem(1, 10)
+    with pytest.raises(ValueError, match="sample_size"):
+        ransac_wahba(src, dst, w, sample_size=1)
+    with pytest.raises(ValueError, match="inlier_deg"):
+        ransac_wahba(src, dst, w, inlier_deg=0.0)
+    with pytest.raises(ValueError, match="weights"):
+        ransac_wahba(src, dst, w[:, :5])
