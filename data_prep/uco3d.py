@@ -1,0 +1,779 @@
+"""Convert a uCO3D download into training shards of :mod:`lightning_canon.data.schema`.
+
+Usage::
+
+    python -m data_prep.uco3d --root UCO3D_ROOT --set-list all-categories --subset train \
+        --out DIR [--views K] [--groups-per-sequence G] [--size S] [--margin M] [--workers W] \
+        [--sequences-per-shard N] [--points P] [--no-alignment] [--limit N]
+
+What one sequence becomes (DESIGN sections 3 and 9): ``G`` shard samples, each a group of ``K``
+views picked by stratified temporal sampling (the annotated frames, sorted by timestamp, cut into
+``K`` equal strata; group ``g`` takes the ``g``-th frame of a per-stratum random permutation, so
+groups share no frame while a stratum has enough). Each view is undistorted, cropped and resized
+in one resampling: a square crop centred on the box of the undistorted mask, of side
+``(1 + 2 * margin) * max(box w, box h)``, stored at ``S x S``, with ``valid`` = 0 where the crop
+leaves the original frame. Cameras leave the one adapter
+(:func:`data_prep.uco3d_format.pytorch3d_ndc_to_opencv`) as OpenCV cameras of the undistorted
+pinhole image, and are expressed in the normalised sequence frame ``x_seq = scale * R_seq_src @
+(x_src - center_src)``: ``R_seq_src`` is the stored uCO3D alignment rotation (``R_a.T`` of
+``X_aligned = s * (X @ R_a + T_a)``; its ``s`` and ``T_a`` drop out of the normalisation), or the
+identity with ``--no-alignment`` (the no-PCA ablation), or the robust PCA frame where a sequence
+has no stored alignment; ``center_src`` and ``scale`` make the 10/90 %-quantile box of the
+segmented cloud centred with diagonal 1. ``points.npy`` holds up to ``P`` points of that cloud.
+
+Scale and robustness: the sorted sequence list is cut into shards of ``N`` sequences; shard ``i``
+is one unit of work (a process-pool task) written as ``{subset}-{i:06d}.tar.partial`` and renamed,
+then recorded by ``parts/{subset}-{i:06d}.json``. A rerun skips every shard whose record and tar
+are in place and redoes the rest, so an interrupted run finishes with the same bytes as an
+uninterrupted one (sampling is seeded by sequence name, members have fixed tar metadata). A
+sequence with a missing cloud or video, an unreadable frame, an empty mask, malformed metadata or
+a path leaving the root is skipped and reported; the run goes on. ``manifest.json`` (written last)
+lists shards (with sha256), converted sequences and skipped ones with their reason. Nothing is
+written outside ``--out`` and no file name is derived from metadata (sample keys are sanitised).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import io
+import json
+import multiprocessing
+import os
+import queue
+import re
+import sys
+import tarfile
+import time
+from collections import Counter
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from data_prep.uco3d_format import (
+    SequenceAnnotation,
+    SequenceFault,
+    SetListIndex,
+    UCO3DMetadata,
+    VideoReader,
+    pytorch3d_ndc_to_opencv,
+    read_ply_points,
+    safe_join,
+    set_list_path,
+    undistort_pixels,
+    undistortion_maps,
+)
+from lightning_canon.data import schema
+
+__all__ = [
+    "ConvertConfig",
+    "convert",
+    "convert_sequence",
+    "crop_view",
+    "main",
+    "normalisation",
+    "sample_key",
+    "stratified_groups",
+]
+
+MANIFEST = "manifest.json"
+CONFIG = "conversion-{subset}.json"
+PARTS = "parts"
+SET_LIST_INDEX = "set_list_index-{subset}.sqlite"
+MIN_MASK_PIXELS = 16
+MIN_CLOUD_POINTS = 16
+_PARTIAL = ".partial"
+_PLAIN_NAME = re.compile(r"^[A-Za-z0-9_-]+$")
+
+
+@dataclass(frozen=True)
+class ConvertConfig:
+    """Everything a conversion depends on.
+
+    Attributes:
+        root: uCO3D dataset root (holds ``metadata.sqlite``).
+        out: output folder (shards, ``parts/``, ``manifest.json``).
+        set_list: set-list name, ``set_lists/set_lists_<set_list>.sqlite``.
+        subset: subset of the set list ("train", "val").
+        views: K, views per group.
+        groups_per_sequence: G, groups (shard samples) per sequence.
+        size: stored crop size S (square).
+        margin: crop padding on each side, as a fraction of the longer mask-box side.
+        sequences_per_shard: sequences per shard (the unit of work and of resumption).
+        points: at most this many cloud points are stored per group.
+        alignment: apply the stored uCO3D alignment (False: identity, the no-PCA ablation).
+        limit: convert only the first ``limit`` sequences of the sorted list (None: all).
+        mask_threshold: foreground probability above which a mask pixel is object (uCO3D's
+            ``box_crop_mask_thr``).
+        jpeg_quality: JPEG quality of the stored RGB.
+        seed: seed of frame selection and point subsampling (combined with the sequence name).
+        workers: processes (0: convert in this process; not part of the resumable identity).
+    """
+
+    root: Path
+    out: Path
+    set_list: str = "all-categories"
+    subset: str = "train"
+    views: int = 4
+    groups_per_sequence: int = 4
+    size: int = 512
+    margin: float = 0.5
+    sequences_per_shard: int = 64
+    points: int = 4096
+    alignment: bool = True
+    limit: int | None = None
+    mask_threshold: float = 0.4
+    jpeg_quality: int = 95
+    seed: int = 0
+    workers: int = 1
+
+    def identity(self) -> dict[str, Any]:
+        """The fields that decide the shards' bytes (a resumed run must match them)."""
+        skip = {"root", "out", "workers"}
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name not in skip}
+
+    def validate(self) -> None:
+        if not _PLAIN_NAME.match(self.subset):
+            raise ValueError(f"--subset must match {_PLAIN_NAME.pattern}, got {self.subset!r}")
+        set_list_path(self.root, self.set_list)  # validates the name
+        if self.views < 1 or self.groups_per_sequence < 1 or self.size < 8:
+            raise ValueError("need views >= 1, groups-per-sequence >= 1 and size >= 8")
+        if self.margin < 0 or self.sequences_per_shard < 1 or self.points < 1:
+            raise ValueError("need margin >= 0, sequences-per-shard >= 1 and points >= 1")
+
+
+# ------------------------------------------------------------------------------- sequence
+
+
+def sample_key(sequence_name: str, group: int) -> str:
+    """``<sequence_id>_<group>`` made safe: only ``[A-Za-z0-9_-]``; altered names get a hash.
+
+    >>> sample_key("1-234-567", 0)
+    '1-234-567_00'
+    >>> sample_key("../../evil", 1)
+    '______evil-1361ca8c_01'
+    """
+    safe = re.sub(r"[^A-Za-z0-9_-]", "_", sequence_name)
+    if safe != sequence_name or not safe:
+        safe = f"{safe}-{hashlib.sha1(sequence_name.encode()).hexdigest()[:8]}"
+    return f"{safe}_{group:02d}"
+
+
+def _rng_for(sequence_name: str, seed: int) -> np.random.Generator:
+    digest = hashlib.sha256(f"{seed}:{sequence_name}".encode()).digest()
+    return np.random.default_rng(int.from_bytes(digest[:8], "little"))
+
+
+def stratified_groups(
+    num_frames: int, views: int, groups: int, rng: np.random.Generator
+) -> np.ndarray:
+    """Stratified temporal sampling with jitter: (G, K) indices into time-sorted frames.
+
+    The frames are cut into ``views`` contiguous strata of (nearly) equal length; within each
+    stratum a random permutation is drawn and group ``g`` takes its entry ``g mod len``, so each
+    group has one frame per stratum and groups repeat a frame only when a stratum is shorter
+    than ``groups``.
+
+    Args:
+        num_frames: number of time-sorted frames, >= ``views``.
+        views: K.
+        groups: G.
+        rng: generator (seeded by sequence name for determinism).
+
+    Returns:
+        int64 (G, K) array, increasing along K.
+    """
+    if num_frames < views:
+        raise ValueError(f"need at least {views} frames, got {num_frames}")
+    bounds = np.linspace(0, num_frames, views + 1).astype(np.int64)
+    out = np.empty((groups, views), np.int64)
+    for k in range(views):
+        lo, hi = int(bounds[k]), int(bounds[k + 1])
+        perm = lo + rng.permutation(hi - lo)
+        out[:, k] = perm[np.arange(groups) % len(perm)]
+    return out
+
+
+def normalisation(points_src: np.ndarray, R_seq_src: np.ndarray | None) -> Any:
+    """The sequence normalisation ``x_seq = scale * R @ (x_src - center)`` (DESIGN section 3).
+
+    Args:
+        points_src: (N, 3) segmented cloud in the source (SfM) frame.
+        R_seq_src: (3, 3) rotation to use (stored alignment or identity), or None for the
+            robust PCA frame (:func:`lightning_canon.geometry.pca.pca_frame`).
+
+    Returns:
+        :class:`lightning_canon.geometry.pca.PCAFrame` (float64 tensors): with a given
+        rotation, ``center = R.T @ (lo + hi) / 2`` and ``scale = 1 / ||hi - lo||`` for the
+        per-axis 10th/90th quantiles ``lo, hi`` of ``R @ x`` (Hazen interpolation, as
+        ``pca_frame``).
+    """
+    import torch
+
+    from lightning_canon.geometry.pca import PCAFrame, pca_frame
+
+    if R_seq_src is None:
+        return pca_frame(torch.from_numpy(points_src).double())
+    z = points_src @ R_seq_src.T  # (N, 3) rows are R @ x
+    lo = np.quantile(z, 0.1, axis=0, method="hazen")
+    hi = np.quantile(z, 0.9, axis=0, method="hazen")
+    diag = float(np.linalg.norm(hi - lo))
+    if not np.isfinite(diag) or diag <= 0:
+        raise SequenceFault("bad_point_cloud", "the robust box of the cloud is degenerate")
+    return PCAFrame(
+        R=torch.from_numpy(np.asarray(R_seq_src, np.float64)),
+        center=torch.from_numpy(R_seq_src.T @ ((lo + hi) / 2)),
+        scale=torch.tensor(1.0 / diag, dtype=torch.float64),
+        ok=torch.tensor(True),
+    )
+
+
+def crop_view(
+    rgb: np.ndarray,
+    mask_prob: np.ndarray,
+    K: np.ndarray,
+    D: np.ndarray,
+    size: int,
+    margin: float,
+    mask_threshold: float = 0.4,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Undistort, crop around the mask and resize one frame in a single resampling.
+
+    The crop is the square of side ``(1 + 2 margin) * max(w, h)`` centred on the box ``(w, h)``
+    of the mask in the *undistorted* image (the mask's outline undistorted point by point). A
+    crop wider than ``S`` source pixels is resampled at ``2 S`` (bilinear, through
+    :func:`undistortion_maps`; the source is first area-downscaled when the crop covers more
+    than ``4 S`` source pixels) and area-averaged to ``S``; a smaller one is resampled straight
+    at ``S``. Intrinsics follow exactly: ``K_S = A @ K`` with the crop-resize pixel affine ``A``.
+
+    Args:
+        rgb: uint8 (H, W, 3) original (distorted) frame.
+        mask_prob: uint8 (H, W) foreground probability x 255.
+        K: (3, 3) pixel intrinsics of the original frame (continuous pixels).
+        D: (12,) OpenCV-order distortion.
+        size: S.
+        margin: padding per side as a fraction of the longer box side.
+        mask_threshold: probability threshold of the object mask.
+
+    Returns:
+        ``(rgb uint8 (S, S, 3), mask uint8 (S, S) 0/255, valid uint8 (S, S) 0/255,
+        K float64 (3, 3))``.
+
+    Raises:
+        SequenceFault: ``empty_mask`` if fewer than ``MIN_MASK_PIXELS`` object pixels.
+    """
+    import cv2
+    import torch
+
+    from lightning_canon.geometry.cameras import crop_resize_camera, resize_camera
+
+    H, W = mask_prob.shape
+    fg = (mask_prob > mask_threshold * 255).astype(np.uint8)
+    if int(fg.sum()) < MIN_MASK_PIXELS:
+        raise SequenceFault("empty_mask", f"{int(fg.sum())} object pixels")
+    contours, _ = cv2.findContours(fg, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    centres = np.concatenate([c.reshape(-1, 2) for c in contours]).astype(np.float64) + 0.5
+    corners = np.array([[-0.5, -0.5], [0.5, -0.5], [-0.5, 0.5], [0.5, 0.5]])
+    outline = (centres[:, None, :] + corners).reshape(-1, 2)  # pixel corners of the boundary
+    und = undistort_pixels(outline, K, D)
+    (x0, y0), (x1, y1) = und.min(0), und.max(0)
+    side = max(x1 - x0, y1 - y0) * (1.0 + 2.0 * margin)
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    box = torch.tensor([cx - side / 2, cy - side / 2, cx + side / 2, cy + side / 2])
+    K_t = torch.from_numpy(np.asarray(K, np.float64))
+
+    # Downsampling crops are resampled at 2 S and area-averaged to S (no aliasing); crops with
+    # fewer source pixels than S are upsampled straight to S.
+    inter = 2 * size if side > size else size
+    src_rgb, src_mask, K_src = rgb, mask_prob, K_t
+    if side > 2 * inter:  # shrink the source first so the bilinear remap does not alias
+        f = inter / side
+        w_s, h_s = max(1, round(W * f)), max(1, round(H * f))
+        src_rgb = cv2.resize(rgb, (w_s, h_s), interpolation=cv2.INTER_AREA)
+        src_mask = cv2.resize(mask_prob, (w_s, h_s), interpolation=cv2.INTER_AREA)
+        K_src = resize_camera(K_t, (w_s / W, h_s / H)).K
+    K_inter = crop_resize_camera(K_t, box, inter).K
+    map_x, map_y = undistortion_maps(K_src.numpy(), D, K_inter.numpy(), (inter, inter))
+    remap = dict(interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    rgb_i = cv2.remap(src_rgb, map_x, map_y, **remap)
+    mask_i = cv2.remap(src_mask, map_x, map_y, **remap)
+    h_src, w_src = src_mask.shape
+    inside = (map_x >= -0.5) & (map_x <= w_src - 0.5) & (map_y >= -0.5) & (map_y <= h_src - 0.5)
+    valid_i = inside.astype(np.uint8) * 255
+
+    if inter != size:
+        shrink = dict(dsize=(size, size), interpolation=cv2.INTER_AREA)
+        rgb_i, valid_i, mask_i = (cv2.resize(a, **shrink) for a in (rgb_i, valid_i, mask_i))
+        K_inter = resize_camera(K_inter, (size / inter, size / inter)).K
+    valid_s = np.where(valid_i >= 128, 255, 0).astype(np.uint8)
+    mask_s = np.where(mask_i > mask_threshold * 255, 255, 0).astype(np.uint8) & valid_s
+    return rgb_i, mask_s, valid_s, K_inter.numpy()
+
+
+def _alignment_rotation(
+    seq: SequenceAnnotation, use_alignment: bool
+) -> tuple[np.ndarray | None, str]:
+    """Column-vector ``R_seq_src`` from the stored row-vector ``R_a`` (or None: PCA)."""
+    if not use_alignment:
+        return np.eye(3), "none"
+    if seq.alignment_rotation is None:
+        return None, "pca"
+    R = seq.alignment_rotation.T  # x_aligned = s * (R_a.T @ x + T_a)
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
+        raise SequenceFault("bad_annotation", "alignment_rotation is not a rotation")
+    u, _, vt = np.linalg.svd(R)  # re-orthonormalise float32 storage noise
+    return u @ vt, "stored"
+
+
+def convert_sequence(
+    name: str, meta_db: UCO3DMetadata, set_index: SetListIndex, cfg: ConvertConfig
+) -> tuple[list[schema.SequenceGroup], dict[str, Any]]:
+    """Convert one sequence into ``G`` validated :class:`schema.SequenceGroup` samples.
+
+    Args:
+        name: sequence name (from the set list).
+        meta_db: opened ``metadata.sqlite``.
+        set_index: the subset's frames.
+        cfg: conversion settings.
+
+    Returns:
+        ``(groups, info)``: the groups and a manifest record (category, frames, alignment mode).
+
+    Raises:
+        SequenceFault: the sequence cannot be converted (the caller skips it).
+    """
+    import torch
+
+    from lightning_canon.geometry.pca import apply_similarity, normalize_camera
+
+    seq = meta_db.sequence(name)
+    wanted = set_index.frame_numbers(name)
+    frames = [
+        f
+        for f in meta_db.frames(name)
+        if f.frame_number in wanted and (f.mask_mass is None or f.mask_mass > 0)
+    ]
+    if len(frames) < cfg.views:
+        raise SequenceFault("too_few_frames", f"{len(frames)} usable frames < {cfg.views} views")
+    points = read_ply_points(safe_join(cfg.root, seq.segmented_point_cloud_path, "point_cloud"))
+    points = points[np.isfinite(points).all(axis=1)]
+    if len(points) < MIN_CLOUD_POINTS:
+        raise SequenceFault("bad_point_cloud", f"only {len(points)} finite points")
+    video_path = safe_join(cfg.root, seq.video_path, "video")
+    mask_path = safe_join(cfg.root, seq.mask_video_path, "mask_video")
+
+    R_seq_src, mode = _alignment_rotation(seq, cfg.alignment)
+    frame = normalisation(points, R_seq_src)
+    rng = _rng_for(name, cfg.seed)
+    selection = stratified_groups(len(frames), cfg.views, cfg.groups_per_sequence, rng)
+
+    views: dict[int, tuple[np.ndarray, ...]] = {}
+    with VideoReader(video_path, "video") as rgb_video, VideoReader(mask_path, "mask_video") as mv:
+        for i in sorted(set(selection.ravel().tolist())):  # time order: forward seeks
+            fr = frames[i]
+            rgb = rgb_video.read(fr.timestamp)
+            if rgb.shape[:2] != tuple(fr.image_size_hw):
+                raise SequenceFault(
+                    "bad_annotation", f"frame is {rgb.shape[:2]}, metadata says {fr.image_size_hw}"
+                )
+            mask = mv.read_channel(fr.timestamp, 0)
+            if mask.shape != rgb.shape[:2]:
+                import cv2
+
+                mask = cv2.resize(mask, rgb.shape[1::-1], interpolation=cv2.INTER_LINEAR)
+            R_cv, t_cv, K = pytorch3d_ndc_to_opencv(
+                fr.R, fr.T, fr.focal_length, fr.principal_point, fr.image_size_hw
+            )
+            try:
+                crop = crop_view(
+                    rgb, mask, K, fr.distortion, cfg.size, cfg.margin, cfg.mask_threshold
+                )
+            except SequenceFault as e:
+                raise SequenceFault(e.kind, f"frame {fr.frame_number}: {e.message}") from e
+            views[i] = (*crop, R_cv, t_cv)
+
+    R_cam_src = torch.from_numpy(np.stack([views[i][4] for i in sorted(views)]))
+    t_cam_src = torch.from_numpy(np.stack([views[i][5] for i in sorted(views)]))
+    R_cam_seq, t_cam_seq = normalize_camera(R_cam_src, t_cam_src, frame)
+    extr = {i: (R_cam_seq[j].numpy(), t_cam_seq[j].numpy()) for j, i in enumerate(sorted(views))}
+
+    keep = np.sort(rng.choice(len(points), size=min(cfg.points, len(points)), replace=False))
+    points_seq = apply_similarity(torch.from_numpy(points[keep]), frame).numpy()
+    num_frames = max(f.frame_number for f in frames) + 1
+    groups = []
+    for g, row in enumerate(selection):
+        idx = row.tolist()
+        group = schema.SequenceGroup(
+            key=sample_key(name, g),
+            meta=schema.SequenceMeta(
+                sequence_id=name,
+                category=seq.category or "",
+                num_views=cfg.views,
+                image_size=(cfg.size, cfg.size),
+                frame_index=[frames[i].frame_number for i in idx],
+                num_frames=num_frames,
+                R_seq_src=frame.R.tolist(),
+                center_src=frame.center.tolist(),
+                scale=float(frame.scale),
+                source="uco3d",
+                split=cfg.subset,
+            ),
+            rgb=np.stack([views[i][0] for i in idx]),
+            mask=np.stack([views[i][1] for i in idx]),
+            valid=np.stack([views[i][2] for i in idx]),
+            K=np.stack([views[i][3] for i in idx]).astype(np.float32),
+            R_cam_seq=np.stack([extr[i][0] for i in idx]).astype(np.float32),
+            t_cam_seq=np.stack([extr[i][1] for i in idx]).astype(np.float32),
+            points=points_seq.astype(np.float32),
+        )
+        group.validate()
+        groups.append(group)
+    info = {
+        "sequence_name": name,
+        "category": seq.category,
+        "super_category": seq.super_category,
+        "alignment": mode,
+        "groups": [g.key for g in groups],
+        "frames": [[frames[i].frame_number for i in r] for r in selection],
+    }
+    return groups, info
+
+
+# --------------------------------------------------------------------------------- shards
+
+
+def _write_tar(path: Path, samples: Sequence[dict[str, Any]]) -> tuple[int, str]:
+    """Write encoded samples to ``path`` via ``path.partial`` + rename; return (bytes, sha256).
+
+    Members are ``{key}.{member}`` with fixed metadata (USTAR, mtime 0, uid/gid 0, mode 0644),
+    the conventions of :mod:`data_prep.shards`, so equal samples give equal bytes.
+    """
+    partial = path.with_name(path.name + _PARTIAL)
+    with tarfile.open(partial, "w", format=tarfile.USTAR_FORMAT) as tar:
+        for sample in samples:
+            key = sample["__key__"]
+            for name, data in sample.items():
+                if name.startswith("__"):
+                    continue
+                schema.check_member_safe(name)
+                info = tarfile.TarInfo(f"{key}.{name}")
+                info.size = len(data)
+                info.mtime, info.mode, info.uid, info.gid = 0, 0o644, 0, 0
+                info.uname = info.gname = ""
+                tar.addfile(info, io.BytesIO(data))
+    digest = hashlib.sha256(partial.read_bytes()).hexdigest()
+    size = partial.stat().st_size
+    os.replace(partial, path)
+    return size, digest
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    partial = path.with_name(path.name + _PARTIAL)
+    partial.write_text(json.dumps(obj, indent=1, sort_keys=True))
+    os.replace(partial, path)
+
+
+def _shard_name(cfg: ConvertConfig, index: int) -> str:
+    return f"{cfg.subset}-{index:06d}.tar"
+
+
+def _part_path(cfg: ConvertConfig, index: int) -> Path:
+    return cfg.out / PARTS / f"{cfg.subset}-{index:06d}.json"
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _open_inputs(cfg: ConvertConfig) -> tuple[UCO3DMetadata, SetListIndex]:
+    key = (str(cfg.root), str(cfg.out), cfg.set_list, cfg.subset)
+    if _WORKER.get("key") != key:
+        if "meta" in _WORKER:
+            _WORKER["meta"].close()
+            _WORKER["index"].close()
+        meta = UCO3DMetadata(Path(cfg.root) / "metadata.sqlite")
+        index = SetListIndex(
+            set_list_path(cfg.root, cfg.set_list),
+            cfg.subset,
+            cfg.out / SET_LIST_INDEX.format(subset=cfg.subset),
+        )
+        _WORKER.update(key=key, meta=meta, index=index)
+    return _WORKER["meta"], _WORKER["index"]
+
+
+def _init_worker(progress: Any) -> None:
+    import cv2
+
+    cv2.setNumThreads(1)  # one core per worker process; the pool provides the parallelism
+    _WORKER["progress"] = progress
+
+
+def _convert_shard(
+    cfg: ConvertConfig, index: int, names: list[str], tick: Callable[[bool], None] | None = None
+) -> dict[str, Any]:
+    """Convert the sequences of shard ``index``, write its tar and its record; return the record."""
+    meta_db, set_index = _open_inputs(cfg)
+    progress = _WORKER.get("progress")
+    samples, converted, skipped = [], [], []
+    start = time.perf_counter()
+    for name in names:
+        t0, c0 = time.perf_counter(), time.process_time()
+        try:
+            groups, info = convert_sequence(name, meta_db, set_index, cfg)
+            samples += [schema.encode_sample(g, cfg.jpeg_quality) for g in groups]
+            seconds = time.perf_counter() - t0
+            cpu = time.process_time() - c0
+            converted.append({**info, "seconds": round(seconds, 4), "cpu_seconds": round(cpu, 4)})
+            ok = True
+        except SequenceFault as e:
+            skipped.append({"sequence_name": name, "fault": e.kind, "reason": e.message})
+            ok = False
+        except Exception as e:  # a broken file must not end a 170k-sequence run
+            skipped.append({"sequence_name": name, "fault": "error", "reason": repr(e)})
+            ok = False
+        if tick is not None:
+            tick(ok)
+        elif progress is not None:
+            progress.put(ok)
+    record: dict[str, Any] = {
+        "index": index,
+        "file": None,
+        "bytes": 0,
+        "sha256": None,
+        "num_samples": len(samples),
+        "sequences": names,
+        "converted": converted,
+        "skipped": skipped,
+    }
+    if samples:
+        shard = cfg.out / _shard_name(cfg, index)
+        record["bytes"], record["sha256"] = _write_tar(shard, samples)
+        record["file"] = shard.name
+    record["seconds"] = round(time.perf_counter() - start, 4)
+    _write_json(_part_path(cfg, index), record)
+    return record
+
+
+def _shard_done(cfg: ConvertConfig, index: int) -> dict[str, Any] | None:
+    """The shard's record if the shard is complete (record and tar of the recorded size)."""
+    part = _part_path(cfg, index)
+    if not part.is_file():
+        return None
+    try:
+        record = json.loads(part.read_text())
+    except (OSError, ValueError):
+        return None
+    if record.get("file"):
+        tar = cfg.out / record["file"]
+        if not tar.is_file() or tar.stat().st_size != record.get("bytes"):
+            return None
+    return record
+
+
+def _prepare_out(cfg: ConvertConfig) -> None:
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    (cfg.out / PARTS).mkdir(exist_ok=True)
+    identity = json.loads(json.dumps(cfg.identity()))
+    cfg_path = cfg.out / CONFIG.format(subset=cfg.subset)
+    if cfg_path.is_file():
+        previous = json.loads(cfg_path.read_text())
+        if previous != identity:
+            diff = {k: (previous.get(k), v) for k, v in identity.items() if previous.get(k) != v}
+            raise SystemExit(
+                f"{cfg.out} holds a conversion with other settings {diff} (old, new); "
+                "use another --out or delete it"
+            )
+    else:
+        _write_json(cfg_path, identity)
+    patterns = [
+        (cfg.out, f"{cfg.subset}-*{_PARTIAL}"),
+        (cfg.out / PARTS, f"{cfg.subset}-*{_PARTIAL}"),
+    ]
+    for folder, pattern in patterns:
+        for stale in folder.glob(pattern):
+            stale.unlink()  # leftovers of an interrupted writer; their shard is redone
+    manifest = _read_manifest(cfg.out)
+    if cfg.subset in manifest["splits"]:  # until this run ends, the split is not complete
+        del manifest["splits"][cfg.subset]
+        _write_json(cfg.out / MANIFEST, manifest)
+
+
+def _read_manifest(out: Path) -> dict[str, Any]:
+    path = out / MANIFEST
+    if path.is_file():
+        manifest = json.loads(path.read_text())
+        if manifest.get("converter") == "data_prep.uco3d":
+            return manifest
+    return {"converter": "data_prep.uco3d", "schema_version": schema.SCHEMA_VERSION, "splits": {}}
+
+
+def convert(cfg: ConvertConfig, show_progress: bool = True) -> dict[str, Any]:
+    """Run (or resume) the conversion of one subset into ``cfg.out``.
+
+    ``out/manifest.json`` holds one entry per converted subset under ``"splits"``; the entry of
+    ``cfg.subset`` is removed when the run starts and written when it ends.
+
+    Args:
+        cfg: settings.
+        show_progress: draw a tqdm bar (sequences/s and ETA) on stderr.
+    """
+    from tqdm import tqdm
+
+    cfg.validate()
+    _prepare_out(cfg)
+    _, set_index = _open_inputs(cfg)
+    names = set_index.sequence_names()
+    if cfg.limit is not None:
+        names = names[: cfg.limit]
+    n = cfg.sequences_per_shard
+    tasks = [(i, names[i * n : (i + 1) * n]) for i in range((len(names) + n - 1) // n)]
+    records = {i: r for i, _ in tasks if (r := _shard_done(cfg, i)) is not None}
+    pending = [(i, chunk) for i, chunk in tasks if i not in records]
+    bar = tqdm(
+        total=sum(len(c) for _, c in pending),
+        unit="seq",
+        desc=f"uco3d {cfg.subset}",
+        disable=not show_progress,
+        smoothing=0.05,
+    )
+    skipped_count = 0
+
+    def tick(ok: bool) -> None:
+        nonlocal skipped_count
+        skipped_count += not ok
+        bar.set_postfix(skipped=skipped_count, refresh=False)
+        bar.update(1)
+
+    start = time.perf_counter()
+    if cfg.workers <= 0:
+        for i, chunk in pending:
+            records[i] = _convert_shard(cfg, i, chunk, tick)
+    elif pending:
+        ctx = multiprocessing.get_context("spawn")
+        progress = ctx.Queue()
+        with ProcessPoolExecutor(
+            max_workers=cfg.workers, mp_context=ctx, initializer=_init_worker, initargs=(progress,)
+        ) as pool:
+            futures: dict[Future, int] = {
+                pool.submit(_convert_shard, cfg, i, chunk): i for i, chunk in pending
+            }
+            remaining = set(futures)
+            try:
+                while remaining:
+                    try:
+                        while True:
+                            tick(progress.get(timeout=0.2))
+                    except queue.Empty:
+                        pass
+                    done, remaining = wait(remaining, timeout=0, return_when=FIRST_COMPLETED)
+                    for fut in done:
+                        records[futures[fut]] = fut.result()
+            except BaseException:  # Ctrl-C or a dead worker: drop the queued shards, keep done ones
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
+            while True:  # ticks still in the queue
+                try:
+                    tick(progress.get(timeout=0.05))
+                except queue.Empty:
+                    break
+    bar.close()
+    elapsed = time.perf_counter() - start
+
+    ordered = [records[i] for i, _ in tasks]
+    converted = [c for r in ordered for c in r["converted"]]
+    skipped = [s for r in ordered for s in r["skipped"]]
+    split = {
+        "config": cfg.identity(),
+        "shards": [r["file"] for r in ordered if r["file"]],
+        "sequences": len(converted),
+        "categories": dict(sorted(Counter(str(c["category"]) for c in converted).items())),
+        "num_sequences": len(names),
+        "num_converted": len(converted),
+        "num_skipped": len(skipped),
+        "num_samples": sum(r["num_samples"] for r in ordered),
+        "skipped_by_fault": dict(sorted(Counter(s["fault"] for s in skipped).items())),
+        "shard_files": [
+            {k: r[k] for k in ("file", "bytes", "sha256", "num_samples", "sequences")}
+            for r in ordered
+            if r["file"]
+        ],
+        "converted": [
+            {k: v for k, v in c.items() if k not in ("seconds", "cpu_seconds")} for c in converted
+        ],
+        "skipped": skipped,
+        "timing": {
+            "this_run_seconds": round(elapsed, 3),
+            "this_run_sequences": sum(len(c) for _, c in pending),
+            "workers": cfg.workers,
+            "median_seconds_per_converted_sequence": round(
+                float(np.median([c["seconds"] for c in converted])) if converted else 0.0, 4
+            ),
+            "median_cpu_seconds_per_converted_sequence": round(
+                float(np.median([c["cpu_seconds"] for c in converted])) if converted else 0.0, 4
+            ),
+        },
+    }
+    split = json.loads(json.dumps(split, default=str))
+    manifest = _read_manifest(cfg.out)
+    manifest["splits"][cfg.subset] = split
+    _write_json(cfg.out / MANIFEST, manifest)
+    return split
+
+
+def _parse(argv: Sequence[str] | None) -> ConvertConfig:
+    p = argparse.ArgumentParser(
+        prog="python -m data_prep.uco3d", description="uCO3D -> lightning_canon training shards."
+    )
+    p.add_argument("--root", type=Path, required=True, help="uCO3D dataset root")
+    p.add_argument("--set-list", default="all-categories", help="set_lists_<name>.sqlite")
+    p.add_argument("--subset", default="train", help="subset of the set list (train, val)")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--views", type=int, default=4, help="K views per group")
+    p.add_argument("--groups-per-sequence", type=int, default=4, help="G groups per sequence")
+    p.add_argument("--size", type=int, default=512, help="stored crop size S (square)")
+    p.add_argument("--margin", type=float, default=0.5, help="crop padding per side / box side")
+    p.add_argument("--sequences-per-shard", type=int, default=64)
+    p.add_argument("--points", type=int, default=4096, help="max cloud points stored per group")
+    p.add_argument("--workers", type=int, default=1, help="processes (0: in this process)")
+    p.add_argument("--no-alignment", action="store_true", help="identity R_seq_src (no-PCA)")
+    p.add_argument("--limit", type=int, default=None, help="first N sequences (sorted)")
+    p.add_argument("--seed", type=int, default=0)
+    a = p.parse_args(argv)
+    return ConvertConfig(
+        root=a.root,
+        out=a.out,
+        set_list=a.set_list,
+        subset=a.subset,
+        views=a.views,
+        groups_per_sequence=a.groups_per_sequence,
+        size=a.size,
+        margin=a.margin,
+        sequences_per_shard=a.sequences_per_shard,
+        points=a.points,
+        alignment=not a.no_alignment,
+        limit=a.limit,
+        seed=a.seed,
+        workers=a.workers,
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """CLI entry point (see the module docstring)."""
+    cfg = _parse(argv)
+    manifest = convert(cfg, show_progress=True)
+    t = manifest["timing"]
+    rate = t["this_run_sequences"] / t["this_run_seconds"] if t["this_run_seconds"] > 0 else 0.0
+    print(
+        f"{manifest['num_converted']} converted, {manifest['num_skipped']} skipped "
+        f"{manifest['skipped_by_fault']}, {len(manifest['shards'])} shards in {cfg.out}; "
+        f"this run: {t['this_run_sequences']} sequences in {t['this_run_seconds']:.1f} s "
+        f"({rate:.3f} seq/s with {cfg.workers} worker(s))",
+        file=sys.stderr,
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,694 @@
+"""Reader of the on-disk uCO3D layout, and the one camera adapter out of its conventions.
+
+Layout (DESIGN section 9; facebookresearch/uco3d ``orm_types.py``, ``uco3d_dataset.py``)::
+
+    ROOT/metadata.sqlite                    tables frame_annots, sequence_annots
+    ROOT/set_lists/set_lists_<name>.sqlite  table set_lists(sequence_name, frame_number, subset)
+    ROOT/<super_category>/<category>/<sequence>/rgb_video.mp4
+                                               mask_video.mkv
+                                               segmented_point_cloud.ply
+
+* Array columns are blobs of ``struct``-packed values in native (little-endian on every machine
+  uCO3D was exported on) byte order: ``float`` columns are float32 (``"f"``), ``int`` columns are
+  int32 (``"i"``); e.g. ``_viewpoint_R`` is 9 float32 row-major, ``_image_size`` is 2 int32
+  ``(H, W)``. A blob of float64 of the right count is accepted too.
+* Cameras are PyTorch3D row-vector cameras in isotropic NDC: ``X_cam = X_world @ R + T`` with
+  +X left, +Y up, +Z forward; ``focal_length`` and ``principal_point`` in NDC units of the
+  shorter image side. :func:`pytorch3d_ndc_to_opencv` is the only place converted from.
+* ``_viewpoint_colmap_distortion_coeffs`` are 12 coefficients that uCO3D hands to OpenCV as-is,
+  so they are OpenCV's 12-vector of the rational + thin-prism model in OpenCV's order
+  ``(k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4)`` (not ``k1..k6, p1, p2``), relative to the
+  pinhole intrinsics of the original frame.
+* ``alignment_rotation`` / ``_translation`` / ``_scale`` (per sequence) map the reconstruction to
+  the dataset's object-centric frame, row-vector form: ``X_aligned = s * (X @ R_a + T_a)``;
+  with column vectors that is ``x_aligned = s * (R_a.T @ x + T_a)``.
+* Frames live in the videos only; a frame is the video frame at ``frame_timestamp`` seconds
+  (``cv2.CAP_PROP_POS_MSEC`` seek, as the uCO3D loader does). The mask video holds the
+  foreground probability times 255 in every channel.
+
+Pixel convention here is the project's (DESIGN section 3): continuous coordinates, pixel centres
+at integer + 0.5. PyTorch3D NDC and COLMAP agree with it; OpenCV's image functions put pixel
+centres on integers, so intrinsics are shifted by half a pixel on the way into ``cv2`` (the
+uCO3D loader skips that shift, a 0.5 px error).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sqlite3
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+
+import numpy as np
+
+__all__ = [
+    "DISTORTION_ORDER",
+    "FRAME_TABLE",
+    "SEQUENCE_TABLE",
+    "SET_LISTS_TABLE",
+    "FrameAnnotation",
+    "SequenceAnnotation",
+    "SequenceFault",
+    "SetListIndex",
+    "UCO3DMetadata",
+    "VideoReader",
+    "decode_blob",
+    "distort_normalized",
+    "encode_blob",
+    "opencv_to_pytorch3d_ndc",
+    "pytorch3d_ndc_to_opencv",
+    "read_ply_points",
+    "safe_join",
+    "set_list_path",
+    "undistort_pixels",
+    "undistortion_maps",
+    "write_ply_points",
+]
+
+FRAME_TABLE = "frame_annots"
+SEQUENCE_TABLE = "sequence_annots"
+SET_LISTS_TABLE = "set_lists"
+DISTORTION_ORDER = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4")
+
+_FRAME_COLUMNS = (
+    "frame_number",
+    "frame_timestamp",
+    "_image_size",
+    "_mask_mass",
+    "_viewpoint_R",
+    "_viewpoint_T",
+    "_viewpoint_focal_length",
+    "_viewpoint_principal_point",
+    "_viewpoint_colmap_distortion_coeffs",
+    "_viewpoint_intrinsics_format",
+)
+_SEQUENCE_COLUMNS = (
+    "sequence_name",
+    "category",
+    "super_category",
+    "_video_path",
+    "_mask_video_path",
+    "_segmented_point_cloud_path",
+    "alignment_rotation",
+    "alignment_translation",
+    "alignment_scale",
+)
+
+
+class SequenceFault(Exception):
+    """A sequence cannot be converted; the converter skips it and reports ``kind`` and the text.
+
+    Args:
+        kind: short machine-readable class of the fault ("missing_point_cloud", "missing_video",
+            "unreadable_frame", "empty_mask", "bad_annotation", "unsafe_path", ...).
+        message: human-readable detail.
+    """
+
+    def __init__(self, kind: str, message: str) -> None:
+        super().__init__(f"{kind}: {message}")
+        self.kind = kind
+        self.message = message
+
+
+# ----------------------------------------------------------------------------------- blobs
+
+
+def decode_blob(blob: bytes | None, count: int, kind: str = "f") -> np.ndarray | None:
+    """Unpack a uCO3D array blob into a flat float64/int64 array of ``count`` values.
+
+    Args:
+        blob: the column value (``None`` for SQL NULL).
+        count: expected number of values (9 for a 3x3 rotation, 12 for the distortion, ...).
+        kind: ``"f"`` for float columns, ``"i"`` for int columns.
+
+    Returns:
+        ``None`` for NULL, else the values (float64 for ``"f"``, int64 for ``"i"``).
+
+    Raises:
+        SequenceFault: the blob has neither 4 nor 8 bytes per value.
+    """
+    if blob is None:
+        return None
+    blob = bytes(blob)
+    if len(blob) == 4 * count:
+        fmt = "<" + kind * count
+    elif len(blob) == 8 * count:
+        fmt = "<" + ("d" if kind == "f" else "q") * count
+    else:
+        raise SequenceFault("bad_annotation", f"blob of {len(blob)} bytes for {count} values")
+    values = struct.unpack(fmt, blob)
+    return np.asarray(values, dtype=np.float64 if kind == "f" else np.int64)
+
+
+def encode_blob(values: np.ndarray | list | tuple, kind: str = "f") -> bytes:
+    """Pack values the way uCO3D stores them (row-major, float32 ``"f"`` or int32 ``"i"``)."""
+    flat = np.asarray(values).reshape(-1).tolist()
+    return struct.pack("<" + kind * len(flat), *flat)
+
+
+# ------------------------------------------------------------------------------ annotations
+
+
+@dataclass(frozen=True)
+class FrameAnnotation:
+    """One ``frame_annots`` row, decoded (PyTorch3D conventions, as stored).
+
+    Attributes:
+        frame_number: 0-based number of the frame in its sequence.
+        timestamp: seconds from the video start.
+        image_size_hw: (H, W) of the original frame.
+        mask_mass: soft foreground pixel count (may be None).
+        R: (3, 3) PyTorch3D rotation, ``X_cam = X_world @ R + T``.
+        T: (3,) PyTorch3D translation.
+        focal_length: (2,) NDC focal length.
+        principal_point: (2,) NDC principal point.
+        distortion: (12,) OpenCV-order distortion coefficients (zeros if NULL).
+        intrinsics_format: the stored format tag (uCO3D's loader ignores it; see module doc).
+    """
+
+    frame_number: int
+    timestamp: float
+    image_size_hw: tuple[int, int]
+    mask_mass: float | None
+    R: np.ndarray
+    T: np.ndarray
+    focal_length: np.ndarray
+    principal_point: np.ndarray
+    distortion: np.ndarray
+    intrinsics_format: str | None
+
+
+@dataclass(frozen=True)
+class SequenceAnnotation:
+    """The ``sequence_annots`` columns the converter needs.
+
+    Attributes:
+        sequence_name: the sequence's unique name (untrusted text: never a path by itself).
+        category: LVIS category.
+        super_category: super-category.
+        video_path, mask_video_path, segmented_point_cloud_path: relative to the dataset root.
+        alignment_rotation: (3, 3) row-vector ``R_a`` or None.
+        alignment_translation: (3,) ``T_a`` or None.
+        alignment_scale: ``s`` or None.
+    """
+
+    sequence_name: str
+    category: str | None
+    super_category: str | None
+    video_path: str | None
+    mask_video_path: str | None
+    segmented_point_cloud_path: str | None
+    alignment_rotation: np.ndarray | None
+    alignment_translation: np.ndarray | None
+    alignment_scale: float | None
+
+
+def _connect_read_only(path: Path) -> sqlite3.Connection:
+    if not path.is_file():
+        raise FileNotFoundError(f"no such sqlite file: {path}")
+    return sqlite3.connect(f"file:{path.resolve()}?mode=ro", uri=True)
+
+
+class UCO3DMetadata:
+    """Read-only access to ``metadata.sqlite`` by sequence name (one connection per process).
+
+    Args:
+        path: the ``metadata.sqlite`` file.
+    """
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        self._db = _connect_read_only(self.path)
+
+    def close(self) -> None:
+        self._db.close()
+
+    def sequence(self, name: str) -> SequenceAnnotation:
+        """The sequence row; raises :class:`SequenceFault` if absent or malformed."""
+        row = self._db.execute(
+            f"SELECT {', '.join(_SEQUENCE_COLUMNS)} FROM {SEQUENCE_TABLE} WHERE sequence_name = ?",
+            (name,),
+        ).fetchone()
+        if row is None:
+            raise SequenceFault("bad_annotation", f"no {SEQUENCE_TABLE} row")
+        d = dict(zip(_SEQUENCE_COLUMNS, row, strict=True))
+        rot = decode_blob(d["alignment_rotation"], 9)
+        trans = decode_blob(d["alignment_translation"], 3)
+        return SequenceAnnotation(
+            sequence_name=d["sequence_name"],
+            category=d["category"],
+            super_category=d["super_category"],
+            video_path=d["_video_path"],
+            mask_video_path=d["_mask_video_path"],
+            segmented_point_cloud_path=d["_segmented_point_cloud_path"],
+            alignment_rotation=None if rot is None else rot.reshape(3, 3),
+            alignment_translation=trans,
+            alignment_scale=None if d["alignment_scale"] is None else float(d["alignment_scale"]),
+        )
+
+    def frames(self, name: str) -> list[FrameAnnotation]:
+        """All annotated frames of a sequence with a camera, sorted by (timestamp, number)."""
+        rows = self._db.execute(
+            f"SELECT {', '.join(_FRAME_COLUMNS)} FROM {FRAME_TABLE} WHERE sequence_name = ?",
+            (name,),
+        ).fetchall()
+        frames = []
+        for row in rows:
+            d = dict(zip(_FRAME_COLUMNS, row, strict=True))
+            if d["_viewpoint_R"] is None or d["frame_timestamp"] is None:
+                continue  # no camera or no timestamp: unusable, as in the uCO3D loader
+            size = decode_blob(d["_image_size"], 2, "i")
+            dist = decode_blob(d["_viewpoint_colmap_distortion_coeffs"], 12)
+            frames.append(
+                FrameAnnotation(
+                    frame_number=int(d["frame_number"]),
+                    timestamp=float(d["frame_timestamp"]),
+                    image_size_hw=(int(size[0]), int(size[1])) if size is not None else (0, 0),
+                    mask_mass=None if d["_mask_mass"] is None else float(d["_mask_mass"]),
+                    R=decode_blob(d["_viewpoint_R"], 9).reshape(3, 3),
+                    T=decode_blob(d["_viewpoint_T"], 3),
+                    focal_length=decode_blob(d["_viewpoint_focal_length"], 2),
+                    principal_point=decode_blob(d["_viewpoint_principal_point"], 2),
+                    distortion=np.zeros(12) if dist is None else dist,
+                    intrinsics_format=d["_viewpoint_intrinsics_format"],
+                )
+            )
+        frames.sort(key=lambda f: (f.timestamp, f.frame_number))
+        return frames
+
+
+def set_list_path(root: str | os.PathLike, set_list: str) -> Path:
+    """``ROOT/set_lists/set_lists_<set_list>.sqlite`` (``set_list`` must be a plain name)."""
+    if not set_list or any(c in set_list for c in "/\\") or set_list.startswith("."):
+        raise ValueError(f"set list name must be a plain name, got {set_list!r}")
+    return Path(root) / "set_lists" / f"set_lists_{set_list}.sqlite"
+
+
+class SetListIndex:
+    """The frames of one subset of a set list, copied into an indexed sqlite file.
+
+    The uCO3D set-list table has no index; looking a sequence up in it scans ~34M rows. The
+    subset's ``(sequence_name, frame_number)`` pairs are therefore copied once into
+    ``index_path`` (under the output folder) with an index on ``sequence_name``; a finished
+    copy is reused by later (resumed) runs.
+
+    Args:
+        set_list_file: ``set_lists_<name>.sqlite``.
+        subset: e.g. ``"train"``.
+        index_path: where the indexed copy lives.
+    """
+
+    def __init__(self, set_list_file: Path, subset: str, index_path: Path) -> None:
+        self.index_path = index_path
+        if not index_path.is_file():
+            self._build(set_list_file, subset, index_path)
+        self._db = _connect_read_only(index_path)
+
+    @staticmethod
+    def _build(set_list_file: Path, subset: str, index_path: Path) -> None:
+        src = _connect_read_only(set_list_file)
+        src.close()  # only checks it exists and opens
+        partial = index_path.with_name(index_path.name + ".partial")
+        partial.unlink(missing_ok=True)
+        db = sqlite3.connect(partial)
+        try:
+            db.execute("ATTACH DATABASE ? AS src", (f"file:{set_list_file.resolve()}?mode=ro",))
+            db.execute(
+                "CREATE TABLE frames AS SELECT sequence_name, frame_number "
+                f"FROM src.{SET_LISTS_TABLE} WHERE subset = ?",
+                (subset,),
+            )
+            db.execute("CREATE INDEX frames_by_sequence ON frames(sequence_name)")
+            db.commit()
+            db.execute("DETACH DATABASE src")
+        finally:
+            db.close()
+        os.replace(partial, index_path)
+
+    def sequence_names(self) -> list[str]:
+        """Sorted (by code point) distinct names of the subset's sequences."""
+        rows = self._db.execute("SELECT DISTINCT sequence_name FROM frames").fetchall()
+        return sorted(str(r[0]) for r in rows)
+
+    def frame_numbers(self, name: str) -> set[int]:
+        rows = self._db.execute(
+            "SELECT frame_number FROM frames WHERE sequence_name = ?", (name,)
+        ).fetchall()
+        return {int(r[0]) for r in rows}
+
+    def close(self) -> None:
+        self._db.close()
+
+
+def safe_join(root: str | os.PathLike, relative: str | None, what: str) -> Path:
+    """``root / relative`` if it stays inside ``root``; otherwise a :class:`SequenceFault`.
+
+    Paths come from the metadata, i.e. from data; a crafted ``../../x`` or absolute path must not
+    reach outside the dataset (reading) -- and nothing derived from it is ever written.
+    """
+    if not relative:
+        raise SequenceFault(f"missing_{what}", "no path in the metadata")
+    root_resolved = Path(root).resolve()
+    path = (root_resolved / relative).resolve()
+    if os.path.isabs(relative) or not path.is_relative_to(root_resolved):
+        raise SequenceFault("unsafe_path", f"{what} path {relative!r} leaves the dataset root")
+    return path
+
+
+# --------------------------------------------------------------------------------- cameras
+
+
+def pytorch3d_ndc_to_opencv(
+    R: np.ndarray,
+    T: np.ndarray,
+    focal_length: np.ndarray,
+    principal_point: np.ndarray,
+    image_size_hw: tuple[int, int],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """THE adapter: PyTorch3D row-vector isotropic-NDC camera -> OpenCV column-vector camera.
+
+    PyTorch3D: ``X_cam = X_world @ R + T`` (+X left, +Y up). OpenCV flips x and y:
+    ``R_cam_world = diag(-1, -1, 1) @ R.T`` (R with columns 0, 1 negated, transposed),
+    ``t_cam_world = (-T0, -T1, T2)``. Intrinsics with ``s = min(W, H) / 2``:
+    ``f_px = f_ndc * s``, ``c_px = (W / 2, H / 2) - p_ndc * s`` (continuous pixels, centres +0.5).
+
+    Args:
+        R: (3, 3) PyTorch3D rotation.
+        T: (3,) PyTorch3D translation.
+        focal_length: (2,) NDC focal length (fx, fy).
+        principal_point: (2,) NDC principal point (px, py).
+        image_size_hw: (H, W) of the image the NDC refers to.
+
+    Returns:
+        ``(R_cam_world (3, 3), t_cam_world (3,), K (3, 3))`` in float64.
+    """
+    R = np.asarray(R, np.float64).reshape(3, 3)
+    T = np.asarray(T, np.float64).reshape(3)
+    H, W = image_size_hw
+    flip = np.diag([-1.0, -1.0, 1.0])
+    R_cv = flip @ R.T
+    t_cv = flip @ T
+    s = min(W, H) / 2.0
+    f = np.asarray(focal_length, np.float64).reshape(2) * s
+    c = np.array([W / 2.0, H / 2.0]) - np.asarray(principal_point, np.float64).reshape(2) * s
+    K = np.array([[f[0], 0.0, c[0]], [0.0, f[1], c[1]], [0.0, 0.0, 1.0]])
+    return R_cv, t_cv, K
+
+
+def opencv_to_pytorch3d_ndc(
+    R_cam_world: np.ndarray, t_cam_world: np.ndarray, K: np.ndarray, image_size_hw: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Inverse of :func:`pytorch3d_ndc_to_opencv` (used by the fixture and the round-trip test).
+
+    Returns:
+        ``(R (3, 3), T (3,), focal_length (2,), principal_point (2,))`` in PyTorch3D NDC.
+    """
+    H, W = image_size_hw
+    flip = np.diag([-1.0, -1.0, 1.0])
+    R = (flip @ np.asarray(R_cam_world, np.float64)).T
+    T = flip @ np.asarray(t_cam_world, np.float64).reshape(3)
+    s = min(W, H) / 2.0
+    K = np.asarray(K, np.float64)
+    focal = np.array([K[0, 0], K[1, 1]]) / s
+    pp = (np.array([W / 2.0, H / 2.0]) - K[:2, 2]) / s
+    return R, T, focal, pp
+
+
+# ------------------------------------------------------------------------------ distortion
+
+
+def distort_normalized(xy: np.ndarray, D: np.ndarray) -> np.ndarray:
+    """OpenCV's rational + thin-prism model on normalised coordinates (x, y) = (X/Z, Y/Z).
+
+    With ``r2 = x^2 + y^2`` and ``D = (k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4)``::
+
+        radial = (1 + k1 r2 + k2 r2^2 + k3 r2^3) / (1 + k4 r2 + k5 r2^2 + k6 r2^3)
+        x_d = x radial + 2 p1 x y + p2 (r2 + 2 x^2) + s1 r2 + s2 r2^2
+        y_d = y radial + p1 (r2 + 2 y^2) + 2 p2 x y + s3 r2 + s4 r2^2
+
+    Args:
+        xy: (..., 2) undistorted normalised coordinates.
+        D: (12,) coefficients (shorter vectors are zero-padded, as in OpenCV).
+
+    Returns:
+        (..., 2) distorted normalised coordinates.
+    """
+    d = np.zeros(12)
+    d[: len(D)] = np.asarray(D, np.float64).reshape(-1)
+    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = d
+    x, y = xy[..., 0], xy[..., 1]
+    r2 = x * x + y * y
+    radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r2 * r2
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r2 * r2
+    return np.stack([xd, yd], axis=-1)
+
+
+def _cv_intrinsics(K: np.ndarray) -> np.ndarray:
+    """Continuous-pixel K -> OpenCV's integer-centre K (principal point minus half a pixel)."""
+    K_cv = np.array(K, np.float64, copy=True)
+    K_cv[0, 2] -= 0.5
+    K_cv[1, 2] -= 0.5
+    return K_cv
+
+
+def undistort_pixels(uv: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
+    """Distorted continuous pixels -> the pixels of the same rays in the pinhole camera ``K``.
+
+    Args:
+        uv: (N, 2) pixels of the original (distorted) frame, continuous coordinates.
+        K: (3, 3) intrinsics of the frame (continuous).
+        D: (12,) distortion.
+
+    Returns:
+        (N, 2) continuous pixels of the undistorted image with the same ``K``.
+    """
+    import cv2
+
+    K_cv = _cv_intrinsics(K)
+    pts = (np.asarray(uv, np.float64).reshape(-1, 1, 2) - 0.5).astype(np.float64)
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)
+    D = np.asarray(D, np.float64)
+    if hasattr(cv2, "undistortPointsIter"):  # OpenCV 4; OpenCV 5 folded it into undistortPoints
+        out = cv2.undistortPointsIter(pts, K_cv, D, None, K_cv, criteria)
+    else:
+        out = cv2.undistortPoints(pts, K_cv, D, R=None, P=K_cv, criteria=criteria)
+    return out.reshape(-1, 2) + 0.5
+
+
+def undistortion_maps(
+    K_src: np.ndarray, D: np.ndarray, K_out: np.ndarray, out_size_hw: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray]:
+    """``cv2.remap`` maps producing a distortion-free ``K_out`` image from a distorted source.
+
+    For every output pixel the ray through ``K_out`` is distorted with ``D`` and projected with
+    ``K_src``; crop, resize and undistortion thus happen in one resampling. Outside the source
+    the maps point off-image (remap with a constant border to mark them invalid).
+
+    Args:
+        K_src: (3, 3) intrinsics of the source image (continuous).
+        D: (12,) distortion coefficients of the source.
+        K_out: (3, 3) intrinsics of the wanted undistorted output (continuous).
+        out_size_hw: (H, W) of the output.
+
+    Returns:
+        ``(map_x, map_y)``: float32 (H, W) source pixel indices (OpenCV integer-centre).
+    """
+    import cv2
+
+    H, W = out_size_hw
+    map_x, map_y = cv2.initUndistortRectifyMap(
+        _cv_intrinsics(K_src),
+        np.asarray(D, np.float64),
+        None,
+        _cv_intrinsics(K_out),
+        (W, H),
+        cv2.CV_32FC1,
+    )
+    return map_x, map_y
+
+
+# ----------------------------------------------------------------------------------- video
+
+
+class VideoReader:
+    """Frames of one video by timestamp (seconds), as uCO3D's loader seeks them.
+
+    ``cv2.CAP_PROP_POS_MSEC`` seeks go to frame ``floor(t * fps + 0.5)`` (OpenCV's own rule) and
+    decode forward from the previous keyframe, which costs tens of frame decodes each. Requests
+    in increasing time that land at most ``sequential_frames`` ahead of the current position are
+    therefore served by decoding forward (``grab``) to that same frame instead of seeking.
+
+    Args:
+        path: the video file.
+        what: name used in fault messages ("video", "mask_video").
+        sequential_frames: read forward instead of seeking for gaps up to this many frames.
+
+    Raises:
+        SequenceFault: ``missing_<what>`` if the file is absent or cannot be opened.
+    """
+
+    def __init__(self, path: Path, what: str, sequential_frames: int = 32) -> None:
+        import cv2
+
+        self.path = path
+        self.what = what
+        self.sequential_frames = sequential_frames
+        if not path.is_file():
+            raise SequenceFault(f"missing_{what}", f"{path.name} not found")
+        self._capture = cv2.VideoCapture(str(path))
+        if not self._capture.isOpened():
+            raise SequenceFault(f"missing_{what}", f"{path.name} cannot be opened")
+        self._fps = float(self._capture.get(cv2.CAP_PROP_FPS))
+
+    def _read_bgr(self, timestamp: float) -> np.ndarray:
+        import cv2
+
+        if not math.isfinite(timestamp) or timestamp < 0:
+            raise SequenceFault("unreadable_frame", f"bad timestamp {timestamp}")
+        cap = self._capture
+        target = int(timestamp * self._fps + 0.5) if self._fps > 0 else -1
+        gap = target - int(cap.get(cv2.CAP_PROP_POS_FRAMES))  # frames to skip before target
+        ok = True
+        if target >= 0 and 0 <= gap <= self.sequential_frames:
+            for _ in range(gap):
+                ok = ok and cap.grab()
+        else:
+            cap.set(cv2.CAP_PROP_POS_MSEC, timestamp * 1000.0)
+        frame = None
+        if ok:
+            ok, frame = cap.read()
+        if not ok or frame is None:
+            raise SequenceFault(
+                "unreadable_frame", f"{self.path.name} has no frame at {timestamp:.3f} s"
+            )
+        return frame
+
+    def read(self, timestamp: float) -> np.ndarray:
+        """The RGB uint8 (H, W, 3) frame at ``timestamp``; raises ``unreadable_frame``."""
+        import cv2
+
+        return cv2.cvtColor(self._read_bgr(timestamp), cv2.COLOR_BGR2RGB)
+
+    def read_channel(self, timestamp: float, channel: int = 0) -> np.ndarray:
+        """One RGB channel, uint8 (H, W), of the frame at ``timestamp`` (masks: channel 0)."""
+        return np.ascontiguousarray(self._read_bgr(timestamp)[..., 2 - channel])
+
+    def close(self) -> None:
+        self._capture.release()
+
+    def __enter__(self) -> VideoReader:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+# ------------------------------------------------------------------------------------- ply
+
+_PLY_TYPES = {
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
+}
+
+
+def read_ply_points(path: Path) -> np.ndarray:
+    """The ``x, y, z`` of the ``vertex`` element of a PLY file, float64 (N, 3).
+
+    Handles ``ascii``, ``binary_little_endian`` and ``binary_big_endian`` files whose elements
+    before ``vertex`` (if any) have only scalar properties.
+
+    Raises:
+        SequenceFault: ``missing_point_cloud`` if absent, ``bad_point_cloud`` if unreadable.
+    """
+    if not path.is_file():
+        raise SequenceFault("missing_point_cloud", f"{path.name} not found")
+    try:
+        with open(path, "rb") as f:
+            if f.readline().strip() != b"ply":
+                raise ValueError("not a PLY file")
+            fmt, elements = None, []
+            while True:
+                line = f.readline()
+                if not line:
+                    raise ValueError("header has no end_header")
+                words = line.decode("ascii", "replace").split()
+                if not words or words[0] in ("comment", "obj_info"):
+                    continue
+                if words[0] == "end_header":
+                    break
+                if words[0] == "format":
+                    fmt = words[1]
+                elif words[0] == "element":
+                    elements.append((words[1], int(words[2]), []))
+                elif words[0] == "property":
+                    if words[1] == "list":
+                        elements[-1][2].append((words[-1], None))
+                    else:
+                        elements[-1][2].append((words[2], _PLY_TYPES[words[1]]))
+            endian = {"binary_little_endian": "<", "binary_big_endian": ">"}.get(fmt)
+            for name, count, props in elements:
+                if any(t is None for _, t in props):
+                    raise ValueError(f"list properties in element {name!r} are not supported")
+                if fmt == "ascii":
+                    rows = [f.readline().split() for _ in range(count)]
+                    data = np.asarray(rows, np.float64).reshape(count, len(props))
+                    columns = {p: data[:, i] for i, (p, _) in enumerate(props)}
+                elif endian is not None:
+                    dtype = np.dtype([(p, endian + t) for p, t in props])
+                    raw = f.read(dtype.itemsize * count)
+                    if len(raw) != dtype.itemsize * count:
+                        raise ValueError("file is truncated")
+                    arr = np.frombuffer(raw, dtype=dtype)
+                    columns = {p: arr[p] for p, _ in props}
+                else:
+                    raise ValueError(f"unknown PLY format {fmt!r}")
+                if name == "vertex":
+                    xyz = np.stack([columns[a] for a in ("x", "y", "z")], axis=-1)
+                    return xyz.astype(np.float64)
+            raise ValueError("no vertex element")
+    except (ValueError, KeyError, OSError) as e:
+        raise SequenceFault("bad_point_cloud", f"{path.name}: {e}") from e
+
+
+def write_ply_points(path: Path, xyz: np.ndarray, rgb: np.ndarray | None = None) -> None:
+    """Write a binary little-endian PLY of float32 ``x, y, z`` and uchar ``red, green, blue``."""
+    xyz = np.asarray(xyz, np.float32).reshape(-1, 3)
+    rgb = np.zeros_like(xyz, dtype=np.uint8) if rgb is None else np.asarray(rgb, np.uint8)
+    dtype = np.dtype(
+        [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    )
+    arr = np.empty(len(xyz), dtype)
+    arr["x"], arr["y"], arr["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    arr["red"], arr["green"], arr["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    header = (
+        "ply\nformat binary_little_endian 1.0\n"
+        f"element vertex {len(xyz)}\n"
+        "property float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    )
+    with open(path, "wb") as f:
+        f.write(header.encode("ascii"))
+        f.write(arr.tobytes())
