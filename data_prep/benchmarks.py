@@ -1,0 +1,188 @@
+"""Convert an evaluation benchmark into shards of :mod:`lightning_canon.data.schema` samples.
+
+Usage::
+
+    python -m data_prep.benchmarks NAME --root ROOT --out OUT [--split test] [--size 256]
+        [--limit N] [--samples-per-shard 256] [--frame-stride 30]
+
+``NAME`` is one of :data:`lightning_canon.eval.benchmarks.BENCHMARKS` (pascal3d, objectnet3d,
+imagenet3d, real275, omni6dpose, objectron). Every annotated object becomes one ``V = 1`` sample
+(:func:`lightning_canon.eval.benchmarks.record_to_group`: square crop of the dataset's box with
+10 % padding, ``K`` of the crop, the OpenCV object-to-camera pose, ``gt.json``), written to
+``OUT/<split>-{index:06d}.tar``. An entry or object that cannot be converted (missing or corrupt
+file, no viewpoint, empty mask, ...) is skipped and reported; the run goes on. ``--limit N``
+stops after ``N`` written samples. ``OUT/manifest.json`` (written last) records the benchmark,
+split, options, shards, counts per category, the skipped entries with their reason, and the
+categories missing from the packaged symmetry table (evaluated as asymmetric, class 1).
+
+REAL275 pickles and ImageNet3D's pickled ``.npz`` records are unpickled by their adapters, so
+converting those benchmarks requires trusting the downloaded files; the shards written here
+contain no pickle.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import Counter
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from data_prep.shards import ShardWriter
+from lightning_canon.data import schema
+from lightning_canon.eval.benchmarks import BENCHMARKS, EntryFault, get_adapter, record_to_group
+from lightning_canon.eval.symmetry import load_symmetry_table
+
+__all__ = ["convert", "main"]
+
+MANIFEST = "manifest.json"
+
+
+def convert(
+    name: str,
+    root: str | Path,
+    out: str | Path,
+    split: str = "test",
+    size: int = 256,
+    limit: int | None = None,
+    samples_per_shard: int = 256,
+    frame_stride: int | None = None,
+    show_progress: bool = True,
+) -> dict[str, Any]:
+    """Convert benchmark ``name`` at ``root`` into shards under ``out``.
+
+    Args:
+        name: benchmark name.
+        root: the benchmark's download folder.
+        out: output folder (created).
+        split: split to convert.
+        size: side of the stored crops.
+        limit: stop after this many written samples (None: all).
+        samples_per_shard: samples per tar.
+        frame_stride: Objectron only: keep every n-th annotated frame.
+        show_progress: draw a tqdm bar over the entries.
+
+    Returns:
+        The manifest (also written to ``out/manifest.json``).
+    """
+    from tqdm import tqdm
+
+    kwargs = {"frame_stride": frame_stride} if name == "objectron" and frame_stride else {}
+    adapter = get_adapter(name, **kwargs)
+    root, out = Path(root), Path(out)
+    entries = adapter.entries(root, split)
+    skipped: list[dict[str, str]] = []
+    categories: Counter[str] = Counter()
+    keys: set[str] = set()
+    written = 0
+    table = load_symmetry_table()
+    bar = tqdm(entries, desc=f"{name}/{split}", unit="entry", disable=not show_progress)
+    with ShardWriter(out, prefix=split, max_samples=samples_per_shard) as writer:
+        for entry in bar:
+            bar.set_postfix(written=written, skipped=len(skipped), refresh=False)
+            if limit is not None and written >= limit:
+                break
+            try:
+                results = adapter.load(root, entry, split)
+            except EntryFault as fault:
+                skipped.append({"entry": entry, "reason": fault.reason, "detail": fault.detail})
+                continue
+            for result in results:
+                if limit is not None and written >= limit:
+                    break
+                if isinstance(result, EntryFault):
+                    skipped.append(
+                        {"entry": entry, "reason": result.reason, "detail": result.detail}
+                    )
+                    continue
+                try:
+                    group = record_to_group(result, size=size)
+                except EntryFault as fault:
+                    skipped.append(
+                        {"entry": result.key, "reason": fault.reason, "detail": fault.detail}
+                    )
+                    continue
+                if group.key in keys:
+                    skipped.append({"entry": result.key, "reason": "duplicate_key", "detail": ""})
+                    continue
+                keys.add(group.key)
+                writer.write(schema.encode_sample(group))
+                categories[result.category] += 1
+                written += 1
+        bar.set_postfix(written=written, skipped=len(skipped))
+        bar.close()
+        shards = writer.close()
+    manifest = {
+        "converter": "data_prep.benchmarks",
+        "benchmark": name,
+        "root": str(root),
+        "split": split,
+        "size": size,
+        "limit": limit,
+        "options": kwargs,
+        "split_file": str(getattr(adapter, "split_file", "") or ""),
+        "num_entries": len(entries),
+        "num_written": written,
+        "num_skipped": len(skipped),
+        "skipped_by_reason": dict(Counter(s["reason"] for s in skipped)),
+        "categories": dict(sorted(categories.items())),
+        "categories_without_symmetry_label": sorted(c for c in categories if c not in table),
+        "shards": shards,
+        "skipped": skipped,
+        "schema_version": schema.SCHEMA_VERSION,
+    }
+    (out / MANIFEST).write_text(json.dumps(manifest, indent=2))
+    return manifest
+
+
+def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="python -m data_prep.benchmarks",
+        description="Convert an evaluation benchmark into V=1 evaluation shards.",
+    )
+    p.add_argument("name", choices=sorted(BENCHMARKS), help="benchmark")
+    p.add_argument("--root", required=True, help="the benchmark's download folder")
+    p.add_argument("--out", required=True, help="output folder for shards and manifest.json")
+    p.add_argument("--split", default="test", help="split to convert (default: test)")
+    p.add_argument("--size", type=int, default=256, help="side of the stored crops (default 256)")
+    p.add_argument("--limit", type=int, default=None, help="stop after N written samples")
+    p.add_argument("--samples-per-shard", type=int, default=256, help="samples per tar")
+    p.add_argument(
+        "--frame-stride", type=int, default=None, help="objectron: every n-th annotated frame"
+    )
+    return p.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """CLI entry point; returns the exit code (0, or 1 when nothing could be converted)."""
+    args = _parse(argv)
+    manifest = convert(
+        args.name,
+        args.root,
+        args.out,
+        split=args.split,
+        size=args.size,
+        limit=args.limit,
+        samples_per_shard=args.samples_per_shard,
+        frame_stride=args.frame_stride,
+    )
+    print(
+        f"{args.name}/{args.split}: {manifest['num_written']} samples written, "
+        f"{manifest['num_skipped']} skipped {manifest['skipped_by_reason']}, "
+        f"{len(manifest['shards'])} shards in {args.out}",
+        file=sys.stderr,
+    )
+    if manifest["categories_without_symmetry_label"]:
+        print(
+            "warning: no symmetry label (evaluated as class 1) for "
+            f"{manifest['categories_without_symmetry_label']}; add rows to "
+            "lightning_canon/eval/symmetry.csv",
+            file=sys.stderr,
+        )
+    return 0 if manifest["num_written"] > 0 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
