@@ -1,0 +1,842 @@
+"""Evaluate a checkpoint with the paper's protocol: ``python -m lightning_canon.evaluate --help``.
+
+Usage::
+
+    python -m lightning_canon.evaluate --ckpt runs/demo/version_0/checkpoints/last.ckpt \
+        --benchmark synthetic --data data/synthetic_demo --mapping-from data/synthetic_demo \
+        --out reports/demo
+
+Every view of every evaluation sample is a single-image query: the crop (mask box plus the
+training crop padding, resized to the network's crop size, K updated) goes through
+:meth:`~lightning_canon.training.module.CanonModule.predict_pose` and the predicted
+``R_cam_cube`` is compared with the ground truth ``R_cam_obj`` (DESIGN section 10).
+
+The learned frame differs from a dataset's object frame by a fixed rotation per category,
+``R_gt ~ R_pred @ B_c``. Three protocols are reported, each with the plain geodesic error
+(``raw``) and the symmetry-aware error (``symmetric``: classes 1, 2, 4 minimise over
+``R_y(2 pi k / s)`` on the object side, class 0 compares up axes only):
+
+- ``mapped``: ``B_c`` fitted on ``--mapping-from`` (training sequences WITH ground truth;
+  chordal mean, symmetry-aware, robust, :func:`~lightning_canon.eval.fit_category_mappings`)
+  and applied to the test predictions. A test category absent from the mapping set (e.g. the
+  synthetic world's held-out categories) uses the mapping pooled over the mapping set's
+  asymmetric categories (``mapping_source = global``): the frame is meant to be shared by all
+  categories. This is the headline number.
+- ``unmapped``: the raw predictions, ``B = I``.
+- ``oracle``: per category, the best of the 24 cube rotations chosen ON THE TEST SET (the
+  research code's protocol). It is tuned on the data it scores, so it is an upper bound, always
+  labelled ORACLE and never the headline.
+
+Without ``--mapping-from`` only ``unmapped`` and ``oracle`` are reported, and a warning says
+so. A failed PnP counts as a 180 degree error (a miss at every threshold) and is also reported
+as the PnP failure rate.
+
+Outputs in ``--out``: ``summary.json`` (everything), ``summary.csv`` (one row per protocol x
+error x scope, scope = ``overall``, ``category_mean`` or ``symmetry_<s>``), ``per_category.csv``
+(one row per category x protocol x error), ``per_image.csv``, and ``accuracy_by_symmetry.png``.
+
+Data arguments take a folder, a glob, a brace pattern or a comma list of shards. For a folder,
+``--data`` reads ``test-*.tar``, else ``heldout-*.tar``, else ``val-*.tar``, else every
+``*.tar`` (``--split NAME`` picks ``NAME-*.tar``); ``--mapping-from`` reads ``train-*.tar``,
+else every ``*.tar``. So ``--benchmark synthetic --data DIR --mapping-from DIR`` evaluates the
+synthetic world's held-out categories with the mapping fitted on its training split.
+
+Exit codes: 0 done; 2 bad input (missing shards, shards without ground truth, a bad or
+untrusted checkpoint, bad arguments); 1 an unexpected internal error. Errors print one line on
+stderr; ``--debug`` shows the traceback. Checkpoints load as in :mod:`lightning_canon.predict`
+(``weights_only=True``; ``--trust-checkpoint`` for files that need full unpickling).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+import tarfile
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lightning_canon.predict import (
+    EXIT_BAD_INPUT,
+    EXIT_ERROR,
+    EXIT_OK,
+    InputError,
+    LoadedCheckpoint,
+    load_checkpoint,
+)
+
+__all__ = [
+    "ERRORS",
+    "PROTOCOLS",
+    "collect_predictions",
+    "evaluate",
+    "main",
+    "resolve_shards",
+]
+
+PROTOCOLS = ("mapped", "unmapped", "oracle")
+ERRORS = ("raw", "symmetric")
+THRESHOLDS = (15.0, 30.0)
+ORACLE_NOTE = (
+    "ORACLE: per category the best of the 24 cube rotations, chosen on the evaluation set "
+    "itself; an upper bound, not a transfer result. Report it separately."
+)
+NO_MAPPING_WARNING = (
+    "WARNING: no --mapping-from: the learned frame is NOT mapped to this dataset's convention. "
+    "Only 'unmapped' (raw predictions, B = I) and ORACLE numbers (best of 24 cube rotations "
+    "chosen ON THE TEST SET, an upper bound) are reported. Pass --mapping-from with training "
+    "sequences that have ground truth for the headline 'mapped' numbers."
+)
+EVAL_SPLITS = ("test", "heldout", "val")
+
+
+# ------------------------------------------------------------------------------------ shards
+def resolve_shards(spec: str, role: str = "data", split: str | None = None) -> list[str]:
+    """Shard files for ``--data`` (``role="data"``) or ``--mapping-from`` (``"mapping"``).
+
+    Args:
+        spec: folder, glob, brace pattern or comma list.
+        role: ``"data"`` prefers test, heldout, val shards in a folder; ``"mapping"`` prefers
+            train shards.
+        split: for a folder, read exactly ``<split>-*.tar``.
+
+    Returns:
+        Sorted existing shard paths.
+
+    Raises:
+        InputError: nothing matches.
+    """
+    from lightning_canon.data.pipeline import expand_shards
+
+    flag = "--data" if role == "data" else "--mapping-from"
+    path = Path(spec).expanduser()
+    if path.is_dir():
+        order = [split] if split else (list(EVAL_SPLITS) if role == "data" else ["train"])
+        for name in order:
+            found = sorted(str(p) for p in path.glob(f"{name}-*.tar"))
+            if found:
+                return found
+        if split:
+            raise InputError(f"{flag} {spec}: no {split}-*.tar shards in this folder")
+        found = sorted(str(p) for p in path.glob("*.tar"))
+        if not found:
+            raise InputError(f"{flag} {spec}: the folder holds no .tar shards")
+        return found
+    try:
+        return expand_shards(spec)
+    except FileNotFoundError as exn:
+        raise InputError(f"{flag}: {exn}") from None
+
+
+def _count_views(shards: Sequence[str], limit: int | None) -> int | None:
+    """Views in the first ``limit`` groups of ``shards`` (from their meta.json), for tqdm."""
+    total = groups = 0
+    try:
+        for shard in shards:
+            with tarfile.open(shard) as tar:
+                for member in tar:
+                    if not member.name.endswith(".meta.json"):
+                        continue
+                    if limit is not None and groups >= limit:
+                        return total
+                    handle = tar.extractfile(member)
+                    meta = json.loads(handle.read()) if handle is not None else {}
+                    total += int(meta.get("num_views", 1))
+                    groups += 1
+    except (OSError, tarfile.TarError, ValueError):
+        return None
+    return total
+
+
+# ------------------------------------------------------------------------------- predictions
+def collect_predictions(
+    checkpoint: LoadedCheckpoint,
+    shards: Sequence[str],
+    batch_size: int = 8,
+    limit: int | None = None,
+    readout: str | None = None,
+    num_workers: int = 0,
+    progress: bool = True,
+    desc: str = "evaluate",
+) -> dict[str, Any]:
+    """Single-view poses of every view of every group in ``shards``, with the ground truth.
+
+    Args:
+        checkpoint: the loaded model.
+        shards: evaluation shards with ``gt.json``.
+        batch_size: groups per batch.
+        limit: read at most this many groups (all views of each).
+        readout: ``"argmax"`` or ``"expected"`` (the checkpoint's when None).
+        num_workers: dataloader workers.
+        progress: show a tqdm bar (stderr).
+        desc: the bar's label.
+
+    Returns:
+        dict: ``R_pred`` (N, 3, 3) float64 ``R_cam_cube``, ``R_gt`` (N, 3, 3) float64
+        ``R_cam_obj``, ``ok`` (N,) bool, ``symmetry`` (N,) int64, ``num_inliers`` (N,),
+        ``inlier_ratio`` (N,), ``entropy`` (N,), ``category``/``sequence_id`` (N lists),
+        ``view`` (N,) index within its group, ``skipped`` (samples skipped as unreadable).
+
+    Raises:
+        InputError: no view with ground truth could be read.
+    """
+    import torch
+    from tqdm.auto import tqdm
+
+    from lightning_canon.data import schema
+    from lightning_canon.data.datamodule import SequenceGroupDataModule
+
+    module = checkpoint.module
+    dm = SequenceGroupDataModule(
+        train_shards=",".join(shards),
+        groups_per_batch=batch_size,
+        crop_size=checkpoint.crop_size,
+        crop_padding=checkpoint.crop_padding,
+        num_workers=num_workers,
+        max_eval_groups=limit,
+    )
+    loader = dm.eval_dataloader(",".join(shards), with_ground_truth=True, views="all")
+    rows: dict[str, list] = {
+        k: []
+        for k in (
+            "R_pred",
+            "R_gt",
+            "ok",
+            "symmetry",
+            "num_inliers",
+            "inlier_ratio",
+            "entropy",
+            "view",
+        )
+    }
+    categories: list[str] = []
+    sequences: list[str] = []
+    bar = tqdm(
+        total=_count_views(shards, limit) if progress else None,
+        desc=desc,
+        unit="img",
+        disable=not progress,
+        file=sys.stderr,
+        dynamic_ncols=True,
+    )
+    try:
+        for batch in loader:
+            images = batch[schema.BATCH_IMAGE]  # (B, V, 3, H, W)
+            B, V = images.shape[:2]
+            pose = module.predict_pose(
+                images.flatten(0, 1).to(module.device),
+                batch[schema.BATCH_K].flatten(0, 1).to(module.device),
+                batch[schema.BATCH_VALID].flatten(0, 1).to(module.device),
+                readout=readout,
+            )
+            rows["R_pred"].append(pose["R"].double().cpu())
+            rows["R_gt"].append(batch[schema.BATCH_R_GT].flatten(0, 1).double())
+            rows["ok"].append(pose["ok"].bool().cpu())
+            sym = torch.as_tensor(batch[schema.BATCH_SYMMETRY]).reshape(B).long()
+            rows["symmetry"].append(sym.repeat_interleave(V))
+            rows["num_inliers"].append(pose["num_inliers"].long().cpu())
+            rows["inlier_ratio"].append(pose["inlier_ratio"].double().cpu())
+            rows["entropy"].append(pose["entropy"].double().cpu())
+            rows["view"].append(torch.arange(V).repeat(B))
+            categories.extend(str(c) for c in batch[schema.BATCH_CATEGORY] for _ in range(V))
+            sequences.extend(str(s) for s in batch[schema.BATCH_SEQUENCE] for _ in range(V))
+            bar.update(B * V)
+    finally:
+        bar.close()
+    if not categories:
+        raise InputError(
+            f"no evaluation sample with ground truth could be read from {len(shards)} shard(s) "
+            f"({dm.skipped} skipped as unreadable); evaluation shards must hold gt.json members "
+            f"(first shard: {shards[0]})"
+        )
+    out: dict[str, Any] = {k: torch.cat(v) for k, v in rows.items()}
+    out["category"] = categories
+    out["sequence_id"] = sequences
+    out["skipped"] = int(dm.skipped)
+    return out
+
+
+# ----------------------------------------------------------------------------------- metrics
+def _fit_mappings(mp: dict[str, Any], inlier_deg: float) -> tuple[dict, Any, dict[str, Any]]:
+
+    from lightning_canon.eval import convention_mapping, fit_category_mappings
+
+    ok = mp["ok"]
+    cats = [c for c, o in zip(mp["category"], ok.tolist(), strict=True) if o]
+    info: dict[str, Any] = {
+        "status": "fitted",
+        "num_images": int(ok.numel()),
+        "num_ok": int(ok.sum()),
+        "inlier_deg": inlier_deg,
+        "categories": {},
+        "global_B": None,
+    }
+    if not cats:
+        info["status"] = "failed: PnP failed on every mapping image; identity used"
+        return {}, None, info
+    table = {c: int(s) for c, s in zip(mp["category"], mp["symmetry"].tolist(), strict=True)}
+    R_pred, R_gt = mp["R_pred"][ok], mp["R_gt"][ok]
+    mappings = fit_category_mappings(R_pred, R_gt, cats, table, inlier_deg=inlier_deg)
+    sym_ok = mp["symmetry"][ok]
+    asym = sym_ok == 1
+    global_B = None
+    if bool(asym.any()):
+        global_B = convention_mapping(R_pred[asym], R_gt[asym], 1, inlier_deg=inlier_deg)
+        info["global_B"] = global_B.tolist()
+    for name, B in mappings.items():
+        info["categories"][name] = {
+            "B": B.tolist(),
+            "symmetry_class": table[name],
+            "num_images": sum(1 for c in mp["category"] if c == name),
+            "num_ok": sum(1 for c in cats if c == name),
+        }
+    for name in sorted(set(mp["category"]) - set(mappings)):
+        info["categories"][name] = {"B": None, "symmetry_class": table[name], "num_ok": 0}
+    return mappings, global_B, info
+
+
+def _errors(R_gt, R, symmetry, ok) -> dict[str, Any]:
+    import torch
+
+    from lightning_canon.eval import rotation_error_deg, symmetric_rotation_error_deg
+
+    nan = torch.full((R.shape[0],), float("nan"), dtype=torch.float64)
+    raw = torch.where(ok, rotation_error_deg(R_gt, R).double(), nan)
+    sym = torch.where(ok, symmetric_rotation_error_deg(R_gt, R, symmetry).double(), nan)
+    return {"raw": raw, "symmetric": sym}
+
+
+def _oracle_rotations(ev: dict[str, Any]):
+    import torch
+
+    from lightning_canon.eval import oracle_cube_mapping
+
+    R_out = ev["R_pred"].clone()
+    chosen: dict[str, Any] = {}
+    cats = ev["category"]
+    for name in sorted(set(cats)):
+        sel = torch.tensor([c == name for c in cats], dtype=torch.bool)
+        use = sel & ev["ok"]
+        if not bool(use.any()):
+            chosen[name] = {"index": None, "B": None}
+            continue
+        best = oracle_cube_mapping(
+            ev["R_pred"][use], ev["R_gt"][use], ev["symmetry"][use], criterion="median"
+        )
+        R_out[sel] = ev["R_pred"][sel] @ best.B.to(R_out)
+        chosen[name] = {"index": int(best.index), "B": best.B.tolist()}
+    return R_out, chosen
+
+
+def _stats(summary: dict[str, float], group: str) -> dict[str, float]:
+    return {
+        "median_deg": summary[f"{group}/median"],
+        "acc15": summary[f"{group}/acc15"],
+        "acc30": summary[f"{group}/acc30"],
+        "count": int(summary[f"{group}/count"]),
+    }
+
+
+def _finite(value: Any) -> Any:
+    """JSON-safe: NaN and inf become None, recursively."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    return value
+
+
+# ------------------------------------------------------------------------------------ output
+def _write_csv(path: Path, header: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
+    def cell(v: Any) -> Any:
+        if isinstance(v, float):
+            return "" if not math.isfinite(v) else f"{v:.6g}"
+        return v
+
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(header)
+        writer.writerows([[cell(v) for v in row] for row in rows])
+
+
+def _plot(path: Path, report: dict[str, Any]) -> None:
+    # A bare Figure on the Agg canvas: no pyplot, no global backend switch.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    headline = report["headline_protocol"]
+    per_sym = report["results"][headline]["symmetric"]["per_symmetry_class"]
+    oracle = report["results"]["oracle"]["symmetric"]["per_symmetry_class"]
+    classes = sorted(per_sym, key=int)
+    labels = [
+        f"class {c}\n({'continuous' if c == '0' else 'none' if c == '1' else c + '-fold'})"
+        f"\nn={per_sym[c]['count']}"
+        for c in classes
+    ]
+    x = np.arange(len(classes))
+    fig = Figure(figsize=(max(4.0, 1.6 * len(classes) + 2), 3.6), dpi=110)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    width = 0.27
+    for i, (key, source, name, hatch) in enumerate(
+        [
+            ("acc15", per_sym, f"Acc@15 ({headline})", None),
+            ("acc30", per_sym, f"Acc@30 ({headline})", None),
+            ("acc30", oracle, "Acc@30 (ORACLE)", "//"),
+        ]
+    ):
+        values = [source[c][key] or 0.0 for c in classes]
+        ax.bar(
+            x + (i - 1) * width, values, width, label=name, hatch=hatch, alpha=0.6 if hatch else 1.0
+        )
+    ax.set_xticks(x, labels, fontsize=8)
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("accuracy (symmetry-aware)")
+    ax.set_title(f"{report['benchmark']}: accuracy per symmetry class", fontsize=10)
+    ax.legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path)
+
+
+def _write_outputs(out: Path, report: dict[str, Any], ev: dict[str, Any], errs: dict) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    files = {
+        "summary_json": str(out / "summary.json"),
+        "summary_csv": str(out / "summary.csv"),
+        "per_category_csv": str(out / "per_category.csv"),
+        "per_image_csv": str(out / "per_image.csv"),
+        "plot": str(out / "accuracy_by_symmetry.png"),
+    }
+    report["files"] = files
+    protocols = [p for p in PROTOCOLS if p in report["results"]]
+
+    rows = []
+    for p in protocols:
+        for e in ERRORS:
+            res = report["results"][p][e]
+            scopes = [("overall", res["overall"]), ("category_mean", res["category_mean"])]
+            scopes += [(f"symmetry_{s}", v) for s, v in sorted(res["per_symmetry_class"].items())]
+            for scope, st in scopes:
+                rows.append(
+                    [
+                        report["benchmark"],
+                        p,
+                        e,
+                        scope,
+                        st["count"],
+                        st["median_deg"],
+                        st["acc15"],
+                        st["acc30"],
+                        report["pnp_failure_rate"],
+                    ]
+                )
+    _write_csv(
+        Path(files["summary_csv"]),
+        [
+            "benchmark",
+            "protocol",
+            "error",
+            "scope",
+            "count",
+            "median_deg",
+            "acc15",
+            "acc30",
+            "pnp_failure_rate",
+        ],
+        rows,
+    )
+
+    rows = []
+    for name, cat in sorted(report["per_category"].items()):
+        for p in protocols:
+            for e in ERRORS:
+                st = report["results"][p][e]["per_category"][name]
+                rows.append(
+                    [
+                        name,
+                        cat["symmetry_class"],
+                        cat["num_images"],
+                        cat["pnp_failure_rate"],
+                        cat["mapping_source"],
+                        p,
+                        e,
+                        st["median_deg"],
+                        st["acc15"],
+                        st["acc30"],
+                    ]
+                )
+    _write_csv(
+        Path(files["per_category_csv"]),
+        [
+            "category",
+            "symmetry_class",
+            "num_images",
+            "pnp_failure_rate",
+            "mapping_source",
+            "protocol",
+            "error",
+            "median_deg",
+            "acc15",
+            "acc30",
+        ],
+        rows,
+    )
+
+    err_cols = [(p, e) for p in protocols for e in ERRORS]
+    rows = []
+    for i in range(len(ev["category"])):
+        rows.append(
+            [
+                ev["sequence_id"][i],
+                int(ev["view"][i]),
+                ev["category"][i],
+                int(ev["symmetry"][i]),
+                int(bool(ev["ok"][i])),
+                int(ev["num_inliers"][i]),
+                float(ev["inlier_ratio"][i]),
+                float(ev["entropy"][i]),
+            ]
+            + [float(errs[p][e][i]) for p, e in err_cols]
+        )
+    _write_csv(
+        Path(files["per_image_csv"]),
+        [
+            "sequence_id",
+            "view",
+            "category",
+            "symmetry_class",
+            "ok",
+            "num_inliers",
+            "inlier_ratio",
+            "entropy",
+        ]
+        + [f"{p}_{e}_deg" for p, e in err_cols],
+        rows,
+    )
+    _plot(Path(files["plot"]), report)
+    Path(files["summary_json"]).write_text(json.dumps(_finite(report), indent=2) + "\n")
+    return files
+
+
+# --------------------------------------------------------------------------------- evaluate
+def evaluate(
+    ckpt: str | Path | LoadedCheckpoint,
+    data: str,
+    mapping_from: str | None = None,
+    out: str | Path | None = None,
+    benchmark: str = "synthetic",
+    readout: str | None = None,
+    limit: int | None = None,
+    mapping_limit: int | None = None,
+    batch_size: int = 8,
+    split: str | None = None,
+    crop_size: int | None = None,
+    crop_padding: float | None = None,
+    num_workers: int = 0,
+    device: str = "cpu",
+    trust_checkpoint: bool = False,
+    inlier_deg: float = 30.0,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Evaluate single-view pose on ``data`` with the paper's protocol (module docstring).
+
+    Args:
+        ckpt: checkpoint path, or an already loaded :class:`LoadedCheckpoint`.
+        data: evaluation shards (folder, glob, brace pattern or comma list) with ground truth.
+        mapping_from: training shards with ground truth to fit the per-category convention
+            mapping on; None reports only the unmapped and ORACLE numbers.
+        out: folder for the CSV/JSON/PNG files, or None to write nothing.
+        benchmark: name recorded in the report (any string; ``"synthetic"`` by default).
+        readout: ``"argmax"`` or ``"expected"`` (the checkpoint's when None).
+        limit: at most this many evaluation groups (all views of each).
+        mapping_limit: at most this many mapping groups (default: ``limit``).
+        batch_size: groups per batch.
+        split: for a folder ``data``, read ``<split>-*.tar``.
+        crop_size: override the network crop size found in the checkpoint's run.
+        crop_padding: override the crop padding.
+        num_workers: dataloader workers.
+        device: torch device.
+        trust_checkpoint: allow checkpoints that need full unpickling.
+        inlier_deg: inlier threshold of the robust mapping fit.
+        progress: show progress bars.
+
+    Returns:
+        The report (also ``out/summary.json``): ``results[protocol][error]`` with
+        ``overall``, ``category_mean``, ``per_category`` and ``per_symmetry_class`` statistics
+        (``median_deg``, ``acc15``, ``acc30``, ``count``), ``headline_protocol``, ``mapping``,
+        ``per_category`` (symmetry class, images, PnP failure rate, mapping source),
+        ``pnp_failure_rate``, ``num_images``, ``warnings`` and ``files``.
+    """
+    import torch
+
+    from lightning_canon.eval import apply_category_mappings, summarize
+
+    if readout is not None and readout not in ("argmax", "expected"):
+        raise InputError(f"--readout must be 'argmax' or 'expected', got {readout!r}")
+    for name, value in (("--limit", limit), ("--mapping-limit", mapping_limit)):
+        if value is not None and value < 1:
+            raise InputError(f"{name} must be >= 1, got {value}")
+    if batch_size < 1:
+        raise InputError(f"--batch-size must be >= 1, got {batch_size}")
+    data_shards = resolve_shards(data, "data", split)
+    mapping_shards = resolve_shards(mapping_from, "mapping") if mapping_from else None
+    if out is not None and Path(out).exists() and not Path(out).is_dir():
+        raise InputError(f"--out {out} exists and is not a folder")
+    checkpoint = (
+        ckpt
+        if isinstance(ckpt, LoadedCheckpoint)
+        else load_checkpoint(ckpt, trust_checkpoint, device, crop_size, crop_padding)
+    )
+    readout = readout or checkpoint.module.readout
+    warn: list[str] = []
+    if checkpoint.crop_source == "default":
+        warn.append(f"crop size not found with the checkpoint; using {checkpoint.crop_size}")
+
+    mappings: dict[str, Any] = {}
+    global_B = None
+    if mapping_shards is not None:
+        mp = collect_predictions(
+            checkpoint,
+            mapping_shards,
+            batch_size,
+            mapping_limit if mapping_limit is not None else limit,
+            readout,
+            num_workers,
+            progress,
+            desc="mapping set",
+        )
+        mappings, global_B, mapping_info = _fit_mappings(mp, inlier_deg)
+        mapping_info["shards"] = mapping_shards
+        if not mapping_info["status"].startswith("fitted"):
+            warn.append(mapping_info["status"])
+    else:
+        warn.append(NO_MAPPING_WARNING)
+        mapping_info = {"status": "absent", "shards": None}
+
+    ev = collect_predictions(
+        checkpoint, data_shards, batch_size, limit, readout, num_workers, progress, "evaluate"
+    )
+    if mapping_shards is None:
+        print(NO_MAPPING_WARNING, file=sys.stderr)
+    cats = ev["category"]
+    ok = ev["ok"]
+    eye = torch.eye(3, dtype=torch.float64)
+    sources: dict[str, str] = {}
+    for name in sorted(set(cats)):
+        sources[name] = (
+            "category" if name in mappings else "global" if global_B is not None else "identity"
+        )
+    rotations = {"unmapped": ev["R_pred"]}
+    if mapping_shards is not None:
+        fallback = global_B if global_B is not None else eye
+        rotations["mapped"] = apply_category_mappings(
+            ev["R_pred"], cats, mappings, default=fallback.double()
+        )
+    rotations["oracle"], oracle_choice = _oracle_rotations(ev)
+
+    errs = {
+        p: _errors(ev["R_gt"], rotations[p], ev["symmetry"], ok)
+        for p in PROTOCOLS
+        if p in rotations
+    }
+    sym_labels = [str(int(s)) for s in ev["symmetry"].tolist()]
+    results: dict[str, Any] = {}
+    for p, by_error in errs.items():
+        results[p] = {}
+        for e, values in by_error.items():
+            summary = summarize(values, cats, THRESHOLDS)
+            per_sym = summarize(values, sym_labels, THRESHOLDS)
+            results[p][e] = {
+                "overall": _stats(summary, "overall"),
+                "category_mean": _stats(summary, "category_mean"),
+                "per_category": {c: _stats(summary, c) for c in sorted(set(cats))},
+                "per_symmetry_class": {s: _stats(per_sym, s) for s in sorted(set(sym_labels))},
+            }
+    per_category = {}
+    for name in sorted(set(cats)):
+        sel = torch.tensor([c == name for c in cats], dtype=torch.bool)
+        per_category[name] = {
+            "symmetry_class": int(ev["symmetry"][sel][0]),
+            "num_images": int(sel.sum()),
+            "pnp_failure_rate": float(1.0 - ok[sel].double().mean()),
+            "mapping_source": sources[name] if mapping_shards is not None else "absent",
+            "oracle_cube_rotation": oracle_choice[name]["index"],
+        }
+    report: dict[str, Any] = {
+        "benchmark": benchmark,
+        "checkpoint": str(checkpoint.path),
+        "global_step": checkpoint.global_step,
+        "readout": readout,
+        "crop_size": checkpoint.crop_size,
+        "crop_padding": checkpoint.crop_padding,
+        "data": {"spec": str(data), "shards": data_shards},
+        "mapping_from": None if mapping_from is None else str(mapping_from),
+        "mapping": mapping_info,
+        "headline_protocol": "mapped" if mapping_shards is not None else "unmapped",
+        "num_images": len(cats),
+        "pnp_failure_rate": float(1.0 - ok.double().mean()),
+        "skipped_samples": int(ev["skipped"]),
+        "thresholds_deg": list(THRESHOLDS),
+        "oracle_note": ORACLE_NOTE,
+        "oracle_choice": oracle_choice,
+        "results": results,
+        "per_category": per_category,
+        "warnings": warn,
+    }
+    if out is not None:
+        _write_outputs(Path(out), report, ev, errs)
+    return _finite(report)
+
+
+# --------------------------------------------------------------------------------------- CLI
+class _Parser(argparse.ArgumentParser):
+    """argparse whose usage errors are one line on stderr and exit code 2."""
+
+    def error(self, message: str):  # noqa: D102 - argparse API
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="python -m lightning_canon.evaluate",
+        description="Single-view pose accuracy of a checkpoint with the paper's protocol.",
+        epilog=(
+            "Protocols: 'mapped' (per-category convention mapping fitted on --mapping-from; "
+            "the headline), 'unmapped' (B = I) and 'oracle' (best of 24 cube rotations chosen "
+            "ON THE TEST SET: an upper bound, labelled ORACLE). Errors: 'raw' geodesic and "
+            "'symmetric'. Exit codes: 0 done, 2 bad input, 1 internal error."
+        ),
+    )
+    parser.add_argument("--ckpt", required=True, help="CanonModule checkpoint (.ckpt)")
+    parser.add_argument("--benchmark", default="synthetic", help="name recorded in the report")
+    parser.add_argument(
+        "--data", required=True, help="evaluation shards with ground truth: folder, glob or list"
+    )
+    parser.add_argument(
+        "--mapping-from",
+        default=None,
+        help="training shards with ground truth for the convention mapping",
+    )
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument(
+        "--split",
+        default=None,
+        help="for a --data folder, read <split>-*.tar (default: test, heldout, val, or all)",
+    )
+    parser.add_argument(
+        "--readout",
+        choices=("argmax", "expected"),
+        default=None,
+        help="3D point per pixel (default: the checkpoint's)",
+    )
+    parser.add_argument("--limit", type=int, default=None, help="at most N evaluation groups")
+    parser.add_argument(
+        "--mapping-limit",
+        type=int,
+        default=None,
+        help="at most N mapping groups (default: --limit)",
+    )
+    parser.add_argument("--batch-size", type=int, default=8, help="groups per batch")
+    parser.add_argument(
+        "--crop-size",
+        type=int,
+        default=None,
+        help="network crop side (default: from the checkpoint's run)",
+    )
+    parser.add_argument("--num-workers", type=int, default=0, help="dataloader workers")
+    parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    parser.add_argument(
+        "--trust-checkpoint",
+        action="store_true",
+        help="allow checkpoints that need full unpickling (can run code)",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    return parser
+
+
+def _print_summary(report: dict[str, Any]) -> None:
+    print(
+        f"{report['benchmark']}: {report['num_images']} images, PnP failure rate "
+        f"{report['pnp_failure_rate']:.3f}"
+    )
+    for p in PROTOCOLS:
+        if p not in report["results"]:
+            continue
+        label = "ORACLE" if p == "oracle" else p
+        for e in ERRORS:
+            o = report["results"][p][e]["overall"]
+            c = report["results"][p][e]["category_mean"]
+
+            def fmt(v):
+                return "nan" if v is None else f"{v:.3f}"
+
+            print(
+                f"  {label:>8} {e:>9}: median {fmt(o['median_deg'])} deg, Acc@15 "
+                f"{fmt(o['acc15'])}, Acc@30 {fmt(o['acc30'])} | category mean Acc@30 "
+                f"{fmt(c['acc30'])}"
+            )
+    if "files" in report:
+        print(f"  wrote {report['files']['summary_json']}")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit code (see the module docstring)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    try:
+        args = _parser().parse_args(argv)
+    except SystemExit as exit_:  # --help, or a usage error already printed as one line
+        return int(exit_.code or 0)
+    try:
+        with warnings.catch_warnings():
+            if not debug:
+                warnings.simplefilter("ignore")
+            report = evaluate(
+                args.ckpt,
+                args.data,
+                mapping_from=args.mapping_from,
+                out=args.out,
+                benchmark=args.benchmark,
+                readout=args.readout,
+                limit=args.limit,
+                mapping_limit=args.mapping_limit,
+                batch_size=args.batch_size,
+                split=args.split,
+                crop_size=args.crop_size,
+                num_workers=args.num_workers,
+                device=args.device,
+                trust_checkpoint=args.trust_checkpoint,
+                progress=not args.no_progress,
+            )
+        _print_summary(report)
+        return EXIT_OK
+    except InputError as exn:
+        if debug:
+            raise
+        print(f"error: {' '.join(str(exn).split())}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exn:
+        if debug:
+            raise
+        text = " ".join(str(exn).split())[:400]
+        print(
+            f"error: {type(exn).__name__}: {text} (re-run with --debug for the traceback)",
+            file=sys.stderr,
+        )
+        return EXIT_ERROR
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1030 @@
+"""Pose of an object in one's own images: ``python -m lightning_canon.predict --help``.
+
+Usage::
+
+    python -m lightning_canon.predict --ckpt runs/demo/version_0/checkpoints/last.ckpt \
+        photo.jpg [--mask photo_mask.png | --bbox x1,y1,x2,y2] [--K fx,fy,cx,cy] --out preds/
+
+For every image: load it (8/16-bit, grayscale, RGB, RGBA, palette; any size up to
+``--max-pixels``), crop around the object (the mask's box or ``--bbox``, padded by the training
+crop padding; the whole image when neither is given, or the alpha channel's box for an RGBA
+image with transparency), resize the crop to the network's crop size ``S`` with the intrinsics
+updated by the same pixel affine (:func:`~lightning_canon.geometry.cameras.crop_resize_camera`),
+and run :meth:`~lightning_canon.training.module.CanonModule.predict_pose`.
+
+The pose maps the canonical cube frame to the camera of the ORIGINAL image,
+``x_cam = R @ x_cube + t``: a crop-and-resize is a pixel affine applied after the projection
+(``K_crop = A @ K``), so the camera frame, and with it ``R`` and ``t``, is the same for the crop
+and for the original image. ``t`` is in cube units (cube diagonal 1), i.e. up to the object's
+unknown scale; its direction is meaningful, its length only relative to the object size.
+
+Default intrinsics when ``--K`` is not given: ``fx = fy = max(H, W)`` (a field of view of about
+53 degrees across the longer side) and the principal point at the image centre ``(W / 2, H / 2)``
+(continuous pixel coordinates, pixel centres at integer + 0.5). A wrong focal length mostly
+biases the translation; the rotation is fairly robust to it.
+
+Outputs per image in ``--out``: ``<stem>.pose.json`` (R, t up to scale, confidence, inliers,
+``ok``; ``"status": "no_pose"`` with a reason when no object or no pose was found) and
+``<stem>.overlay.png`` (left: the image with the predicted cube axes, x red, y green, z blue;
+right: the correspondence colour map, vertex xyz -> RGB, on the object pixels).
+
+Exit codes: 0 every image has a pose; 3 at least one image has no pose (its JSON says why);
+2 bad input (missing or unreadable file, non-image, zero-size, too small (< 8 px a side) or
+too large image, mask of the wrong size, box outside the image, malformed ``--K``/``--bbox``,
+a checkpoint that is not a lightning_canon one, is corrupt, or needs ``--trust-checkpoint``);
+1 an unexpected internal error.
+Errors print one line on stderr; ``--debug`` shows the traceback instead.
+
+Checkpoints are read with ``torch.load(weights_only=True)``: tensors and plain data only, no
+code. Checkpoints written by ``train.py`` (LightningCLI) store the network as a
+``class_path``/``init_args`` config and load this way; the classes they name must live in
+``lightning_canon``. A checkpoint that stores pickled Python objects (e.g. a CanonModule built
+by hand with a network instance as a hyperparameter), or names classes outside
+``lightning_canon``, could run arbitrary code when loaded: it is refused unless
+``--trust-checkpoint`` is given, which you should only do for files you made or trust.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import pickle
+import sys
+import warnings
+import zipfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+__all__ = [
+    "DEFAULT_CROP_PADDING",
+    "DEFAULT_CROP_SIZE",
+    "DEFAULT_MAX_PIXELS",
+    "EXIT_BAD_INPUT",
+    "EXIT_ERROR",
+    "EXIT_NO_POSE",
+    "EXIT_OK",
+    "IMAGE_EXTENSIONS",
+    "Crop",
+    "InputError",
+    "LoadedCheckpoint",
+    "crop_for_network",
+    "default_intrinsics",
+    "load_checkpoint",
+    "load_image",
+    "load_mask",
+    "main",
+    "parse_bbox",
+    "parse_intrinsics",
+    "predict_image",
+    "render_overlay",
+    "run_cli",
+    "vertex_colors",
+]
+
+EXIT_OK = 0
+EXIT_ERROR = 1
+EXIT_BAD_INPUT = 2
+EXIT_NO_POSE = 3
+
+DEFAULT_CROP_SIZE = 64
+DEFAULT_CROP_PADDING = 0.1
+DEFAULT_MAX_PIXELS = 64_000_000
+MIN_IMAGE_SIDE = 8
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".gif", ".ppm")
+TRUSTED_INSTANTIATORS = frozenset({"lightning.pytorch.cli.instantiate_module"})
+TRUSTED_CLASS_PREFIX = "lightning_canon."
+GREY = 0.5  # crop border fill, as the training crops (128 / 255)
+OVERLAY_MAX_SIDE = 1024
+
+
+class InputError(ValueError):
+    """Bad user input: reported as one line on stderr with exit code 2."""
+
+
+# ---------------------------------------------------------------------------------- checkpoint
+@dataclass
+class LoadedCheckpoint:
+    """A CanonModule rebuilt from a checkpoint, with what inference needs to know about it.
+
+    Attributes:
+        module: the model, in eval mode.
+        path: the checkpoint file.
+        crop_size: side S of the crops the network was trained on.
+        crop_padding: mask-box padding fraction of the training/evaluation crops.
+        crop_source: where ``crop_size`` came from (``"argument"``, ``"checkpoint"``,
+            ``"config.yaml"``, ``"backbone"`` or ``"default"``).
+        trusted: True when the file needed full unpickling (``--trust-checkpoint``).
+        global_step: the training step the checkpoint was written at (-1 if unknown).
+    """
+
+    module: Any
+    path: Path
+    crop_size: int
+    crop_padding: float
+    crop_source: str
+    trusted: bool
+    global_step: int
+
+
+def _class_paths(tree: Any) -> list[str]:
+    """Every string stored under a ``class_path``/``_class_path`` key, anywhere in ``tree``."""
+    found: list[str] = []
+    if isinstance(tree, dict):
+        for key, value in tree.items():
+            if key in ("class_path", "_class_path") and isinstance(value, str):
+                found.append(value)
+            else:
+                found.extend(_class_paths(value))
+    elif isinstance(tree, (list, tuple)):
+        for value in tree:
+            found.extend(_class_paths(value))
+    return found
+
+
+def _run_config(path: Path) -> dict[str, Any]:
+    """The LightningCLI ``config.yaml`` of the run that wrote ``path`` (``{}`` if absent)."""
+    import yaml
+
+    for folder in (path.parent, path.parent.parent):
+        config = folder / "config.yaml"
+        if config.is_file():
+            try:
+                loaded = yaml.safe_load(config.read_text())  # plain data only, never code
+            except (OSError, yaml.YAMLError):
+                return {}
+            return loaded if isinstance(loaded, dict) else {}
+    return {}
+
+
+def _crop_settings(
+    path: Path, hparams: dict[str, Any], crop_size: int | None, crop_padding: float | None
+) -> tuple[int, float, str]:
+    """(crop size, crop padding, where the size came from); see :func:`load_checkpoint`."""
+    data = _run_config(path).get("data") or {}
+    data_args = (data.get("init_args") or {}) if isinstance(data, dict) else {}
+    padding = crop_padding
+    if padding is None:
+        padding = hparams.get("crop_padding", data_args.get("crop_padding", DEFAULT_CROP_PADDING))
+    if crop_size is not None:
+        return int(crop_size), float(padding), "argument"
+    if isinstance(hparams.get("crop_size"), int):
+        return int(hparams["crop_size"]), float(padding), "checkpoint"
+    if isinstance(data_args.get("crop_size"), int):
+        return int(data_args["crop_size"]), float(padding), "config.yaml"
+    net = hparams.get("net")
+    net_args = (net.get("init_args") or {}) if isinstance(net, dict) else {}
+    backbone = net_args.get("backbone") if isinstance(net_args.get("backbone"), dict) else {}
+    image_size = (backbone.get("init_args") or {}).get("image_size")
+    if isinstance(image_size, int):
+        return image_size, float(padding), "backbone"
+    return DEFAULT_CROP_SIZE, float(padding), "default"
+
+
+def load_checkpoint(
+    path: str | Path,
+    trust: bool = False,
+    device: str = "cpu",
+    crop_size: int | None = None,
+    crop_padding: float | None = None,
+) -> LoadedCheckpoint:
+    """Load a :class:`~lightning_canon.training.module.CanonModule` checkpoint safely.
+
+    The file is first read with ``torch.load(weights_only=True, mmap=True)`` (tensors and plain
+    containers only; nothing is executed and tensor data is not read yet) and checked: it must
+    be a Lightning checkpoint of a CanonModule, and every ``class_path`` in its hyperparameters
+    must name a ``lightning_canon`` class (LightningCLI rebuilds the network from them). A file
+    that needs full unpickling, or names other classes, is refused unless ``trust``.
+
+    The crop size is, in order: ``crop_size``; ``hyper_parameters["crop_size"]``; the run's
+    ``config.yaml`` next to the checkpoint folder (``data.init_args.crop_size``); a ViT
+    backbone's ``image_size``; else 64 (the demo's).
+
+    Args:
+        path: the ``.ckpt`` file.
+        trust: allow full unpickling and foreign class paths (only for trusted files).
+        device: torch device for the model.
+        crop_size: override of the network's crop size.
+        crop_padding: override of the crop padding fraction.
+
+    Returns:
+        A :class:`LoadedCheckpoint`.
+
+    Raises:
+        InputError: missing, empty, corrupt, foreign or untrusted checkpoint.
+    """
+    import torch
+
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"checkpoint not found: {path}")
+    if not path.is_file():
+        raise InputError(f"checkpoint is not a file: {path}")
+    if path.stat().st_size == 0:
+        raise InputError(f"checkpoint is empty: {path}")
+    if not zipfile.is_zipfile(path):
+        raise InputError(
+            f"{path} is not a PyTorch checkpoint (expected the zip format written by torch.save)"
+        )
+    needs_trust = False
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except pickle.UnpicklingError:
+        needs_trust = True
+        if not trust:
+            raise InputError(
+                f"{path} stores pickled Python objects (e.g. a network instance as a "
+                "hyperparameter), and loading it could run arbitrary code; re-run with "
+                "--trust-checkpoint only if you made or trust this file"
+            ) from None
+        ckpt = torch.load(path, map_location="cpu", weights_only=False, mmap=True)
+    except Exception as exn:
+        raise InputError(
+            f"{path} is a corrupt or unreadable checkpoint ({_one_line(exn)})"
+        ) from exn
+
+    if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
+        raise InputError(f"{path} is not a Lightning checkpoint (no 'state_dict')")
+    state, hparams = ckpt["state_dict"], ckpt.get("hyper_parameters")
+    if (
+        not isinstance(hparams, dict)
+        or "net" not in hparams
+        or not isinstance(state, dict)
+        or "vertices" not in state
+    ):
+        raise InputError(
+            f"{path} is not a lightning_canon CanonModule checkpoint (no 'net' hyperparameter "
+            "or 'vertices' buffer)"
+        )
+    foreign = [c for c in _class_paths(hparams) if not c.startswith(TRUSTED_CLASS_PREFIX)]
+    instantiator = hparams.get("_instantiator")
+    if instantiator is not None and instantiator not in TRUSTED_INSTANTIATORS:
+        foreign.append(f"_instantiator={instantiator}")
+    if foreign and not trust:
+        raise InputError(
+            f"{path} names classes outside lightning_canon ({', '.join(sorted(set(foreign)))}), "
+            "which loading would import and call; re-run with --trust-checkpoint only if you "
+            "trust this file"
+        )
+    size, padding, source = _crop_settings(path, hparams, crop_size, crop_padding)
+    if size < 8:
+        raise InputError(f"crop size must be >= 8, got {size}")
+
+    from lightning_canon.training.module import CanonModule
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            module = CanonModule.load_from_checkpoint(
+                path, map_location="cpu", weights_only=not needs_trust
+            )
+    except Exception as exn:
+        raise InputError(f"could not rebuild the model from {path} ({_one_line(exn)})") from exn
+    module = module.to(device).eval()
+    return LoadedCheckpoint(
+        module=module,
+        path=path,
+        crop_size=size,
+        crop_padding=padding,
+        crop_source=source,
+        trusted=needs_trust or bool(foreign),
+        global_step=int(ckpt.get("global_step", -1)),
+    )
+
+
+# ------------------------------------------------------------------------------------ images
+def _normalise_array(arr: np.ndarray, source: str) -> np.ndarray:
+    """Integer or float image array -> float32 in [0, 1], same shape."""
+    if arr.dtype == np.bool_:
+        return arr.astype(np.float32)
+    if arr.dtype == np.uint8:
+        return arr.astype(np.float32) / 255.0
+    if arr.dtype in (np.uint16, np.dtype(">u2"), np.dtype("<u2")):
+        return arr.astype(np.float32) / 65535.0
+    if np.issubdtype(arr.dtype, np.integer):
+        # PIL's mode "I" (32-bit) holds 16-bit PNGs: treat values above 255 as 16-bit.
+        top = 65535.0 if arr.max(initial=0) > 255 else 255.0
+        return np.clip(arr.astype(np.float32) / top, 0.0, 1.0)
+    if np.issubdtype(arr.dtype, np.floating):
+        arr = np.nan_to_num(arr.astype(np.float32))
+        top = 1.0 if arr.max(initial=0.0) <= 1.0 else 255.0
+        return np.clip(arr / top, 0.0, 1.0)
+    raise InputError(f"{source}: unsupported pixel type {arr.dtype}")
+
+
+def _open_image(path: Path, max_pixels: int, what: str):
+    from PIL import Image, ImageOps, UnidentifiedImageError
+
+    if not path.exists():
+        raise InputError(f"{what} not found: {path}")
+    if not path.is_file():
+        raise InputError(f"{what} is not a file: {path}")
+    if path.stat().st_size == 0:
+        raise InputError(f"{what} is an empty file: {path}")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            img = Image.open(path)  # reads the header only
+            W, H = img.size
+            if W == 0 or H == 0:
+                raise InputError(f"{what} has zero size ({W}x{H}): {path}")
+            if min(W, H) < MIN_IMAGE_SIDE:
+                raise InputError(
+                    f"{what} is too small ({W}x{H}; at least {MIN_IMAGE_SIDE} px a side): {path}"
+                )
+            if W * H > max_pixels:
+                raise InputError(
+                    f"{what} is too large ({W}x{H} = {W * H} pixels > --max-pixels {max_pixels}): "
+                    f"{path}"
+                )
+            img.load()
+            img = ImageOps.exif_transpose(img)
+    except InputError:
+        raise
+    except UnidentifiedImageError:
+        raise InputError(f"{what} {path} is not a readable image") from None
+    except (Image.DecompressionBombError, Image.DecompressionBombWarning) as exn:
+        raise InputError(f"{what} is too large to decode safely: {path} ({exn})") from None
+    except (OSError, SyntaxError, ValueError) as exn:
+        raise InputError(f"{what} could not be decoded: {path} ({_one_line(exn)})") from None
+    return img
+
+
+class LoadedImage(NamedTuple):
+    """An image as float32 arrays in [0, 1]: ``rgb`` (H, W, 3), ``alpha`` (H, W) or None."""
+
+    rgb: np.ndarray
+    alpha: np.ndarray | None
+
+
+def load_image(path: str | Path, max_pixels: int = DEFAULT_MAX_PIXELS) -> LoadedImage:
+    """Read an image file as RGB float32 in [0, 1] (grayscale replicated, alpha kept apart).
+
+    Handles 8- and 16-bit grayscale, RGB, RGBA, LA, palette and CMYK images; applies the EXIF
+    orientation. The size is checked from the header before any pixel is decoded: at least
+    ``MIN_IMAGE_SIDE`` (8) pixels a side, at most ``max_pixels`` pixels.
+
+    Args:
+        path: image file.
+        max_pixels: refuse images with more than this many pixels.
+
+    Returns:
+        :class:`LoadedImage`.
+
+    Raises:
+        InputError: missing, empty, non-image, zero-size, too small, too large or undecodable
+            file.
+    """
+    path = Path(path)
+    img = _open_image(path, max_pixels, "image")
+    alpha = None
+    mode = img.mode
+    if mode in ("RGBA", "LA", "PA") or (mode == "P" and "transparency" in img.info):
+        img = img.convert("RGBA")
+        arr = np.asarray(img)
+        alpha = arr[..., 3].astype(np.float32) / 255.0
+        rgb = arr[..., :3].astype(np.float32) / 255.0
+    elif mode in ("I;16", "I;16B", "I;16L", "I", "F", "L", "1"):
+        gray = _normalise_array(np.asarray(img), str(path))
+        rgb = np.repeat(gray[..., None], 3, axis=-1)
+    else:
+        rgb = _normalise_array(np.asarray(img.convert("RGB")), str(path))
+    rgb = np.ascontiguousarray(rgb, dtype=np.float32)
+    if rgb.ndim != 3 or rgb.shape[-1] != 3:
+        raise InputError(f"image has an unsupported layout {rgb.shape}: {path}")
+    if alpha is not None and (alpha.min() > 0.5 or alpha.max() < 0.5):
+        alpha = None  # fully opaque (or fully transparent): no object outline in it
+    return LoadedImage(rgb, alpha)
+
+
+def load_mask(path: str | Path, size: tuple[int, int], max_pixels: int = DEFAULT_MAX_PIXELS):
+    """Read an object mask (any image; foreground = brighter than half range) of size (H, W).
+
+    Raises:
+        InputError: unreadable mask, or its size differs from the image's.
+    """
+    path = Path(path)
+    img = _open_image(path, max_pixels, "mask")
+    if img.mode in ("RGBA", "LA"):
+        arr = np.asarray(img.convert("RGBA"))
+        # transparent pixels are background whatever their colour
+        values = np.where(arr[..., 3] > 0, arr[..., :3].max(axis=-1) / 255.0, 0.0)
+    elif img.mode in ("I;16", "I;16B", "I;16L", "I", "F", "L", "1"):
+        values = _normalise_array(np.asarray(img), str(path))
+    else:
+        values = _normalise_array(np.asarray(img.convert("RGB")), str(path)).max(axis=-1)
+    H, W = size
+    if values.shape != (H, W):
+        raise InputError(
+            f"mask {path} is {values.shape[1]}x{values.shape[0]} but the image is {W}x{H}"
+        )
+    return values > 0.5
+
+
+def parse_bbox(text: str) -> np.ndarray:
+    """``"x1,y1,x2,y2"`` (pixels, continuous coordinates) -> (4,) float64.
+
+    Raises:
+        InputError: not four finite numbers with x2 > x1 and y2 > y1.
+    """
+    try:
+        box = np.array([float(v) for v in text.split(",")], dtype=np.float64)
+    except ValueError:
+        raise InputError(f"--bbox must be x1,y1,x2,y2 (four numbers), got {text!r}") from None
+    if box.shape != (4,) or not np.isfinite(box).all():
+        raise InputError(f"--bbox must be x1,y1,x2,y2 (four finite numbers), got {text!r}")
+    if box[2] <= box[0] or box[3] <= box[1]:
+        raise InputError(f"--bbox needs x2 > x1 and y2 > y1, got {text!r}")
+    return box
+
+
+def parse_intrinsics(text: str) -> np.ndarray:
+    """``"fx,fy,cx,cy"`` (pixels of the original image) -> (3, 3) float64 K.
+
+    Raises:
+        InputError: not four finite numbers with fx, fy > 0.
+    """
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise InputError(f"--K must be fx,fy,cx,cy (four numbers), got {text!r}") from None
+    if len(values) != 4 or not all(math.isfinite(v) for v in values):
+        raise InputError(f"--K must be fx,fy,cx,cy (four finite numbers), got {text!r}")
+    fx, fy, cx, cy = values
+    if fx <= 0 or fy <= 0:
+        raise InputError(f"--K needs fx > 0 and fy > 0, got {text!r}")
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def default_intrinsics(height: int, width: int) -> np.ndarray:
+    """The documented default K: ``fx = fy = max(H, W)``, principal point ``(W / 2, H / 2)``.
+
+    >>> default_intrinsics(480, 640).tolist()
+    [[640.0, 0.0, 320.0], [0.0, 640.0, 240.0], [0.0, 0.0, 1.0]]
+    """
+    f = float(max(height, width))
+    return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
+
+
+def _box_of(mask: np.ndarray) -> np.ndarray | None:
+    rows = np.flatnonzero(mask.any(axis=1))
+    cols = np.flatnonzero(mask.any(axis=0))
+    if rows.size == 0:
+        return None
+    return np.array([cols[0], rows[0], cols[-1] + 1, rows[-1] + 1], dtype=np.float64)
+
+
+def _clip_box(box: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Intersect ``box`` with the image; InputError when they do not overlap."""
+    clipped = np.array(
+        [max(box[0], 0.0), max(box[1], 0.0), min(box[2], width), min(box[3], height)]
+    )
+    if clipped[2] <= clipped[0] or clipped[3] <= clipped[1]:
+        raise InputError(f"--bbox {box.tolist()} lies outside the {width}x{height} image")
+    return clipped
+
+
+class Crop(NamedTuple):
+    """A network input cut from an image.
+
+    Attributes:
+        image: (S, S, 3) float32 in [0, 1], border filled with grey.
+        valid: (S, S) bool, pixels holding image content (and inside the user mask if any).
+        K: (3, 3) float64 intrinsics of the crop, ``K_crop = [A; 0 0 1] @ K``.
+        A: (2, 3) float64 pixel affine original -> crop (continuous coordinates).
+        box: (4,) the cropped box in original pixels (after padding).
+    """
+
+    image: np.ndarray
+    valid: np.ndarray
+    K: np.ndarray
+    A: np.ndarray
+    box: np.ndarray
+
+
+def crop_for_network(
+    rgb: np.ndarray,
+    K: np.ndarray,
+    box: np.ndarray,
+    size: int,
+    padding: float = 0.0,
+    mask: np.ndarray | None = None,
+) -> Crop:
+    """Aspect-preserving crop-and-resize of ``box`` to ``size x size``, camera updated alike.
+
+    The box is grown by ``padding`` times its larger side, then mapped by
+    ``u_crop = s (u - b) + (S/2, S/2)`` (:func:`~lightning_canon.geometry.cameras
+    .crop_resize_camera`); strong downscales first shrink the image by an integer factor with
+    area averaging (anti-aliasing), which changes the warp but not the affine.
+
+    Args:
+        rgb: (H, W, 3) float32 image in [0, 1].
+        K: (3, 3) intrinsics of ``rgb``.
+        box: (4,) ``(x0, y0, x1, y1)`` continuous pixel coordinates.
+        size: S.
+        padding: box padding fraction.
+        mask: optional (H, W) bool object mask; pixels outside it are marked invalid.
+
+    Returns:
+        :class:`Crop`.
+    """
+    import cv2
+    import torch
+
+    from lightning_canon.data.crops import pad_box
+    from lightning_canon.geometry.cameras import affine_to_cv2, crop_resize_camera
+
+    H, W = rgb.shape[:2]
+    padded = pad_box(box, padding) if padding > 0 else np.asarray(box, np.float64)
+    update = crop_resize_camera(
+        torch.from_numpy(np.asarray(K, np.float64)), torch.from_numpy(padded), int(size)
+    )
+    A = update.A.numpy()
+    scale = float(A[0, 0])
+    shrink = int(math.floor(1.0 / scale)) if scale < 0.5 else 1
+    src, src_valid, src_mask = rgb, np.full((H, W), 255, np.uint8), mask
+    A_src = A
+    if shrink > 1:
+        # Exact integer shrink: continuous coordinate u maps to u / shrink.
+        h2, w2 = max(1, H // shrink), max(1, W // shrink)
+        src = cv2.resize(rgb[: h2 * shrink, : w2 * shrink], (w2, h2), interpolation=cv2.INTER_AREA)
+        src_valid = np.full((h2, w2), 255, np.uint8)
+        if mask is not None:
+            src_mask = (
+                cv2.resize(
+                    mask[: h2 * shrink, : w2 * shrink].astype(np.float32),
+                    (w2, h2),
+                    interpolation=cv2.INTER_AREA,
+                )
+                > 0.5
+            )
+        A_src = A.copy()
+        A_src[:, :2] *= shrink
+    M = affine_to_cv2(torch.from_numpy(A_src)).numpy()
+    S = int(size)
+    image = cv2.warpAffine(
+        np.ascontiguousarray(src, np.float32),
+        M,
+        (S, S),
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=(GREY, GREY, GREY),
+    )
+    valid = cv2.warpAffine(src_valid, M, (S, S), flags=cv2.INTER_LINEAR, borderValue=0) > 127
+    if src_mask is not None:
+        inside = cv2.warpAffine(
+            src_mask.astype(np.uint8) * 255, M, (S, S), flags=cv2.INTER_LINEAR, borderValue=0
+        )
+        valid &= inside > 127
+    return Crop(np.clip(image, 0.0, 1.0), valid, update.K.numpy(), A, padded)
+
+
+# --------------------------------------------------------------------------------- inference
+def vertex_colors(points: np.ndarray, scale: float) -> np.ndarray:
+    """(..., 3) cube-frame points -> (..., 3) RGB in [0, 1]: x -> red, y -> green, z -> blue."""
+    return np.clip(points / (2.0 * scale) + 0.5, 0.0, 1.0)
+
+
+def predict_image(
+    checkpoint: LoadedCheckpoint,
+    rgb: np.ndarray,
+    K: np.ndarray,
+    box: np.ndarray | None = None,
+    mask: np.ndarray | None = None,
+    readout: str | None = None,
+) -> dict[str, Any]:
+    """Pose of the object in one image, in that image's camera: ``x_cam = R @ x_cube + t``.
+
+    Args:
+        checkpoint: the loaded model.
+        rgb: (H, W, 3) float32 in [0, 1].
+        K: (3, 3) intrinsics of ``rgb``.
+        box: (4,) object box, or None: the mask's box, else the whole image (no padding).
+        mask: (H, W) bool object mask, or None. An empty mask gives "no pose".
+        readout: ``"argmax"`` or ``"expected"``; the checkpoint's when None.
+
+    Returns:
+        dict with ``ok``, ``status`` (``"ok"`` / ``"no_pose"``), ``reason``, ``R`` (3, 3),
+        ``t`` (3,), ``num_points``, ``num_inliers``, ``inlier_ratio``, ``entropy`` (floats),
+        ``box`` (the crop box), ``crop`` (:class:`Crop`), ``points3d`` (h, w, 3) and ``used``
+        (h, w) bool, the pixels PnP used.
+    """
+    import torch
+
+    module = checkpoint.module
+    H, W = rgb.shape[:2]
+    padding = checkpoint.crop_padding
+    if box is None and mask is not None:
+        box = _box_of(mask)
+        if box is None:
+            return _no_pose("the mask is empty: no object to crop")
+    if box is None:
+        box, padding = np.array([0.0, 0.0, float(W), float(H)]), 0.0
+    crop = crop_for_network(rgb, K, box, checkpoint.crop_size, padding, mask)
+    if not crop.valid.any():
+        return _no_pose("no valid object pixels inside the crop")
+    device = module.device
+    image = torch.from_numpy(crop.image).permute(2, 0, 1)[None].float().to(device)
+    K_crop = torch.from_numpy(crop.K)[None].float().to(device)
+    valid = torch.from_numpy(crop.valid)[None].to(device)
+    with torch.no_grad():
+        pose = module.predict_pose(image, K_crop, valid, readout=readout)
+    ok = bool(pose["ok"][0])
+    num_points = int(pose["num_points"][0])
+    result = {
+        "ok": ok,
+        "status": "ok" if ok else "no_pose",
+        "reason": None,
+        "R": pose["R"][0].double().cpu().numpy(),
+        "t": pose["t"][0].double().cpu().numpy(),
+        "num_points": num_points,
+        "num_inliers": int(pose["num_inliers"][0]),
+        "inlier_ratio": float(pose["inlier_ratio"][0]),
+        "entropy": float(pose["entropy"][0]),
+        "box": crop.box,
+        "crop": crop,
+        "points3d": pose["points3d"][0].float().cpu().numpy(),
+        "used": pose["mask"][0].cpu().numpy().astype(bool),
+    }
+    if not ok:
+        min_points = int(module.hparams.get("pnp_min_points", 10))
+        result["reason"] = (
+            f"only {num_points} object pixels found (need {min_points}): no object detected"
+            if num_points < min_points
+            else f"PnP found no consistent pose from {num_points} correspondences"
+        )
+    return result
+
+
+def _no_pose(reason: str) -> dict[str, Any]:
+    return {
+        "ok": False,
+        "status": "no_pose",
+        "reason": reason,
+        "R": None,
+        "t": None,
+        "num_points": 0,
+        "num_inliers": 0,
+        "inlier_ratio": 0.0,
+        "entropy": float("nan"),
+        "box": None,
+        "crop": None,
+        "points3d": None,
+        "used": None,
+    }
+
+
+# ------------------------------------------------------------------------------------ output
+def _draw_axes(canvas: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray, length: float):
+    import cv2
+
+    pts = np.concatenate([np.zeros((1, 3)), np.eye(3) * length], 0)  # (4, 3) origin + axes
+    cam = pts @ R.T + t
+    if (cam[:, 2] <= 1e-6).any():
+        return False
+    uv = (cam @ K.T)[:, :2] / cam[:, 2:3]
+    if not np.isfinite(uv).all() or np.abs(uv).max() > 1e6:
+        return False
+    width = max(1, round(max(canvas.shape[:2]) / 150))
+    origin = tuple(int(round(v)) for v in uv[0])
+    for i, color in enumerate([(255, 40, 40), (40, 220, 40), (40, 110, 255)]):
+        end = tuple(int(round(v)) for v in uv[i + 1])
+        cv2.line(canvas, origin, end, color, width, lineType=cv2.LINE_AA)
+    return True
+
+
+def _label(canvas: np.ndarray, text: str) -> None:
+    import cv2
+
+    scale = max(0.25, min(canvas.shape[:2]) / 400)
+    thick = max(1, round(scale * 1.5))
+    org = (4, int(20 * scale) + 2)
+    cv2.putText(canvas, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thick + 2)
+    cv2.putText(canvas, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), thick)
+
+
+def render_overlay(
+    rgb: np.ndarray, K: np.ndarray, result: dict[str, Any], cube_scale: float
+) -> np.ndarray:
+    """Side-by-side panel: image with predicted axes | correspondence colours on the object.
+
+    Both panels are drawn in the original image's geometry (downscaled to at most
+    1024 px on the longer side, with K scaled alike); the colour map is warped back from the
+    crop through the inverse of the crop affine.
+
+    Args:
+        rgb: (H, W, 3) float32 original image.
+        K: (3, 3) its intrinsics.
+        result: :func:`predict_image` output.
+        cube_scale: half extent of the canonical mesh (``vertices.abs().max()``).
+
+    Returns:
+        (H', 2 W', 3) uint8.
+    """
+    import cv2
+    import torch
+
+    from lightning_canon.geometry.cameras import affine_to_cv2, invert_affine
+
+    H, W = rgb.shape[:2]
+    d = min(1.0, OVERLAY_MAX_SIDE / max(H, W))
+    Hd, Wd = max(1, round(H * d)), max(1, round(W * d))
+    sx, sy = Wd / W, Hd / H
+    base = (np.clip(rgb, 0, 1) * 255).astype(np.uint8)
+    if (Hd, Wd) != (H, W):
+        base = cv2.resize(base, (Wd, Hd), interpolation=cv2.INTER_AREA)
+    K_disp = np.diag([sx, sy, 1.0]) @ K
+    left = base.copy()
+    right = (base.astype(np.float32) * 0.35).astype(np.uint8)
+    if result.get("ok") and result.get("R") is not None:
+        # Axes 1.5 half-sides long, shortened for poses close to the camera (t up to scale).
+        length = min(1.5 * cube_scale, 0.5 * float(result["t"][2]))
+        if length <= 0 or not _draw_axes(left, K_disp, result["R"], result["t"], length):
+            _label(left, "pose behind the camera")
+    else:
+        _label(left, "no pose")
+    crop = result.get("crop")
+    if result.get("points3d") is not None and crop is not None:
+        S = crop.image.shape[0]
+        colours = vertex_colors(result["points3d"], cube_scale)  # (h, w, 3)
+        used = result["used"].astype(np.uint8)
+        colours_big = cv2.resize(
+            colours.astype(np.float32), (S, S), interpolation=cv2.INTER_NEAREST
+        )
+        used_big = cv2.resize(used, (S, S), interpolation=cv2.INTER_NEAREST)
+        # crop -> original is the inverse crop affine; original -> display a pure scale.
+        A_crop_disp = np.diag([sx, sy]) @ invert_affine(torch.from_numpy(crop.A)).numpy()
+        M = affine_to_cv2(torch.from_numpy(A_crop_disp)).numpy()
+        warped = cv2.warpAffine(
+            colours_big, M, (Wd, Hd), flags=cv2.INTER_NEAREST, borderValue=(0, 0, 0)
+        )
+        on = cv2.warpAffine(used_big, M, (Wd, Hd), flags=cv2.INTER_NEAREST, borderValue=0) > 0
+        right[on] = (warped[on] * 255).astype(np.uint8)
+    return np.concatenate([left, right], axis=1)
+
+
+def _json_result(
+    image: Path,
+    result: dict[str, Any],
+    K: np.ndarray,
+    K_source: str,
+    ckpt: LoadedCheckpoint,
+    readout: str,
+) -> dict[str, Any]:
+    R, t = result["R"], result["t"]
+    ok = bool(result["ok"])
+    norm = float(np.linalg.norm(t)) if t is not None else 0.0
+    return {
+        "image": str(image),
+        "status": result["status"],
+        "ok": ok,
+        "reason": result["reason"],
+        "frame": "x_cam = R @ x_cube + t (OpenCV camera of the original image; cube diagonal 1)",
+        "R": R.tolist() if ok else None,
+        "t_up_to_scale": t.tolist() if ok else None,
+        "t_direction": (t / norm).tolist() if ok and norm > 0 else None,
+        "confidence": {
+            "inlier_ratio": float(result["inlier_ratio"]),
+            "entropy": None if not math.isfinite(result["entropy"]) else float(result["entropy"]),
+        },
+        "num_inliers": int(result["num_inliers"]),
+        "num_points": int(result["num_points"]),
+        "K": K.tolist(),
+        "K_source": K_source,
+        "crop_box": None if result["box"] is None else [float(v) for v in result["box"]],
+        "crop_size": ckpt.crop_size,
+        "readout": readout,
+        "checkpoint": str(ckpt.path),
+    }
+
+
+# --------------------------------------------------------------------------------------- CLI
+def _one_line(exn: BaseException) -> str:
+    text = " ".join(str(exn).split())
+    return text if len(text) <= 400 else text[:397] + "..."
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse whose usage errors are one line on stderr and exit code 2."""
+
+    def error(self, message: str):  # noqa: D102 - argparse API
+        if "expected one argument" in message:
+            message += "; a value starting with '-' needs '=', e.g. --bbox=-5,0,40,60"
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="python -m lightning_canon.predict",
+        description=(
+            "6D pose (translation up to scale) of the object in each image, in the canonical "
+            "frame shared by all categories: x_cam = R @ x_cube + t."
+        ),
+        epilog=(
+            "Default K when --K is not given: fx = fy = max(H, W), principal point (W/2, H/2) "
+            "(pixel centres at integer + 0.5). Crop: the --mask box or --bbox padded by the "
+            "training crop padding; without either, the alpha channel's box for an RGBA image "
+            "with transparency, else the whole image. Exit codes: 0 every image has a pose, 3 "
+            "some image has no pose, 2 bad input, 1 internal error. Checkpoints load with "
+            "torch.load(weights_only=True); files needing full unpickling are refused unless "
+            "--trust-checkpoint (only for files you trust: unpickling can run code)."
+        ),
+    )
+    parser.add_argument("inputs", nargs="+", metavar="IMAGE_OR_DIR", help="image files or folders")
+    parser.add_argument("--ckpt", required=True, help="CanonModule checkpoint (.ckpt)")
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument(
+        "--mask",
+        help="object mask image of the same size (for a folder: a folder of masks "
+        "named like the images)",
+    )
+    where.add_argument("--bbox", help="object box x1,y1,x2,y2 in pixels of the image")
+    parser.add_argument(
+        "--K",
+        dest="intrinsics",
+        help="intrinsics fx,fy,cx,cy in pixels of the original image "
+        "(default: fx = fy = max(H, W), principal point at the image centre)",
+    )
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument(
+        "--readout",
+        choices=("argmax", "expected"),
+        default=None,
+        help="3D point per pixel (default: the checkpoint's)",
+    )
+    parser.add_argument(
+        "--crop-size",
+        type=int,
+        default=None,
+        help="network crop side (default: from the checkpoint's run)",
+    )
+    parser.add_argument(
+        "--max-pixels",
+        type=int,
+        default=DEFAULT_MAX_PIXELS,
+        help=f"refuse larger images (default {DEFAULT_MAX_PIXELS})",
+    )
+    parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    parser.add_argument(
+        "--trust-checkpoint",
+        action="store_true",
+        help="allow checkpoints that need full unpickling (can run code)",
+    )
+    parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    return parser
+
+
+def _collect_inputs(inputs: Sequence[str], mask: str | None) -> list[tuple[Path, Path | None]]:
+    pairs: list[tuple[Path, Path | None]] = []
+    mask_path = Path(mask) if mask else None
+    if mask_path is not None and not mask_path.exists():
+        raise InputError(f"mask not found: {mask_path}")
+    for item in inputs:
+        path = Path(item)
+        if path.is_dir():
+            files = sorted(
+                p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS
+            )
+            if not files:
+                raise InputError(f"folder {path} holds no images ({', '.join(IMAGE_EXTENSIONS)})")
+            if mask_path is not None and not mask_path.is_dir():
+                raise InputError("with a folder of images, --mask must be a folder of masks")
+            for f in files:
+                m = None
+                if mask_path is not None:
+                    candidates = sorted(
+                        p
+                        for p in mask_path.iterdir()
+                        if p.stem == f.stem and p.suffix.lower() in IMAGE_EXTENSIONS
+                    )
+                    if not candidates:
+                        raise InputError(f"no mask named {f.stem}.* in {mask_path} for {f}")
+                    m = candidates[0]
+                pairs.append((f, m))
+        else:
+            if not path.exists():
+                raise InputError(f"image not found: {path}")
+            if mask_path is not None and mask_path.is_dir():
+                raise InputError(f"--mask {mask_path} is a folder but {path} is one image")
+            pairs.append((path, mask_path))
+    return pairs
+
+
+def _output_stems(paths: Sequence[Path]) -> list[str]:
+    stems = [p.stem for p in paths]
+    if len(set(stems)) == len(stems):
+        return stems
+    return [f"{p.parent.name}_{p.name}".replace(".", "_") for p in paths]
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    """Run the parsed command line; returns the exit code (raises InputError on bad input)."""
+    from PIL import Image
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out} exists and is not a folder")
+    if args.max_pixels < 1:
+        raise InputError(f"--max-pixels must be >= 1, got {args.max_pixels}")
+    box = parse_bbox(args.bbox) if args.bbox else None
+    K_given = parse_intrinsics(args.intrinsics) if args.intrinsics else None
+    pairs = _collect_inputs(args.inputs, args.mask)
+
+    def prepare(image_path: Path, mask_path: Path | None):
+        loaded = load_image(image_path, args.max_pixels)
+        H, W = loaded.rgb.shape[:2]
+        mask = load_mask(mask_path, (H, W), args.max_pixels) if mask_path else None
+        if mask is None and box is None and loaded.alpha is not None:
+            mask = loaded.alpha > 0.5  # the alpha channel outlines the object
+        image_box = _clip_box(box, H, W) if box is not None else None
+        return loaded, mask, image_box
+
+    # One image: check it before the (slow) model load, so bad input fails fast.
+    first = prepare(*pairs[0]) if len(pairs) == 1 else None
+    ckpt = load_checkpoint(
+        args.ckpt, trust=args.trust_checkpoint, device=args.device, crop_size=args.crop_size
+    )
+    if ckpt.trusted:
+        print(
+            f"warning: {ckpt.path} was loaded with full unpickling (--trust-checkpoint)",
+            file=sys.stderr,
+        )
+    if ckpt.crop_source == "default":
+        print(
+            f"warning: the crop size was not found with the checkpoint; assuming "
+            f"{ckpt.crop_size} (pass --crop-size)",
+            file=sys.stderr,
+        )
+    readout = args.readout or ckpt.module.readout
+    cube_scale = float(ckpt.module.vertices.abs().max())
+    out.mkdir(parents=True, exist_ok=True)
+
+    no_pose = bad = 0
+    stems = _output_stems([p for p, _ in pairs])
+    for (image_path, mask_path), stem in zip(pairs, stems, strict=True):
+        try:
+            loaded, mask, image_box = first if first is not None else prepare(image_path, mask_path)
+        except InputError as exn:  # folder mode: report, skip, exit 2 at the end
+            print(f"error: {_one_line(exn)}", file=sys.stderr)
+            bad += 1
+            continue
+        H, W = loaded.rgb.shape[:2]
+        K = K_given if K_given is not None else default_intrinsics(H, W)
+        result = predict_image(ckpt, loaded.rgb, K, image_box, mask, readout)
+        record = _json_result(
+            image_path, result, K, "given" if K_given is not None else "default", ckpt, readout
+        )
+        (out / f"{stem}.pose.json").write_text(json.dumps(record, indent=2) + "\n")
+        overlay = render_overlay(loaded.rgb, K, result, cube_scale)
+        Image.fromarray(overlay).save(out / f"{stem}.overlay.png")
+        if result["ok"]:
+            print(
+                f"{image_path}: pose ok, inliers {result['num_inliers']}/{result['num_points']} "
+                f"(ratio {result['inlier_ratio']:.2f}, entropy {result['entropy']:.2f})"
+            )
+        else:
+            no_pose += 1
+            print(f"{image_path}: no pose ({result['reason']})")
+    if bad:
+        return EXIT_BAD_INPUT
+    return EXIT_NO_POSE if no_pose else EXIT_OK
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit code (see the module docstring)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    try:
+        args = _parser().parse_args(argv)
+    except SystemExit as exit_:  # --help, or a usage error already printed as one line
+        return int(exit_.code or 0)
+    try:
+        with warnings.catch_warnings():
+            if not debug:
+                warnings.simplefilter("ignore")
+            return run_cli(args)
+    except InputError as exn:
+        if debug:
+            raise
+        print(f"error: {_one_line(exn)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exn:
+        if debug:
+            raise
+        print(
+            f"error: {type(exn).__name__}: {_one_line(exn)} (re-run with --debug for the "
+            "traceback)",
+            file=sys.stderr,
+        )
+        return EXIT_ERROR
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,490 @@
+"""Training callbacks: temperature and augmentation schedules, PnP validation, image logging."""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from lightning.pytorch import Callback, LightningModule, Trainer
+from lightning.pytorch.utilities import rank_zero_warn
+from torch import Tensor
+
+from lightning_canon.data import schema
+
+__all__ = [
+    "AugmentationSchedule",
+    "CorrespondenceImageLogger",
+    "PnPValidation",
+    "TemperatureSchedule",
+    "temperature_at",
+]
+
+
+def temperature_at(
+    t: float,
+    boundaries: Sequence[float] = (0.3, 0.8),
+    values: Sequence[float] = (0.2, 0.17, 0.13, 0.1),
+) -> float:
+    """Piecewise-cosine temperature at training progress ``t`` in [0, 1].
+
+    Stage i spans ``[b_{i-1}, b_i]`` (``b_{-1} = 0``, ``b_n = 1``) and goes from ``values[i]``
+    to ``values[i + 1]`` along a half cosine:
+    ``tau = v_end + (v_start - v_end) * (1 + cos(pi u)) / 2`` with ``u`` the progress inside
+    the stage. The paper: 0.20 -> 0.17 up to 30 %, 0.17 -> 0.13 up to 80 %, 0.13 -> 0.10 after.
+
+    Args:
+        t: training progress, ``step / (total - 1)``; clamped to [0, 1].
+        boundaries: increasing stage ends in (0, 1).
+        values: ``len(boundaries) + 2`` temperatures at the stage ends.
+
+    Returns:
+        The temperature.
+    """
+    if len(values) != len(boundaries) + 2:
+        raise ValueError(
+            f"need len(values) == len(boundaries) + 2, got {len(values)} and {len(boundaries)}"
+        )
+    edges = [0.0, *[float(b) for b in boundaries], 1.0]
+    if any(b <= a for a, b in zip(edges[:-1], edges[1:], strict=True)):
+        raise ValueError(f"boundaries must increase strictly inside (0, 1), got {boundaries}")
+    t = min(1.0, max(0.0, float(t)))
+    for i in range(len(edges) - 1):
+        lo, hi = edges[i], edges[i + 1]
+        if t <= hi or i == len(edges) - 2:
+            u = (t - lo) / (hi - lo)
+            start, end = float(values[i]), float(values[i + 1])
+            return end + (start - end) * 0.5 * (1.0 + math.cos(math.pi * u))
+    return float(values[-1])  # unreachable
+
+
+class TemperatureSchedule(Callback):
+    """Sets ``pl_module.tau`` before every training step from the run's progress.
+
+    ``t = global_step / (total - 1)`` with ``total = trainer.estimated_stepping_batches``;
+    see :func:`temperature_at`. The value depends only on the step, so a resumed run continues
+    the schedule exactly.
+
+    Args:
+        boundaries: stage ends as fractions of the run.
+        values: temperatures at the stage ends.
+    """
+
+    def __init__(
+        self,
+        boundaries: Sequence[float] = (0.3, 0.8),
+        values: Sequence[float] = (0.2, 0.17, 0.13, 0.1),
+    ) -> None:
+        temperature_at(0.0, boundaries, values)  # validate
+        self.boundaries = tuple(float(b) for b in boundaries)
+        self.values = tuple(float(v) for v in values)
+        self._total: int | None = None
+
+    def _total_steps(self, trainer: Trainer) -> int:
+        if self._total is None:
+            total = trainer.estimated_stepping_batches
+            if total is None or not math.isfinite(total) or total <= 0:
+                total = trainer.max_steps if trainer.max_steps > 0 else 1
+            self._total = int(total)
+        return self._total
+
+    def tau_at(self, step: int, total: int) -> float:
+        """Temperature at optimiser step ``step`` of ``total``."""
+        return temperature_at(step / max(1, total - 1), self.boundaries, self.values)
+
+    def on_train_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        self._total = None
+        pl_module.set_tau(self.tau_at(trainer.global_step, self._total_steps(trainer)))
+
+    def on_train_batch_start(
+        self, trainer: Trainer, pl_module: LightningModule, batch: Any, batch_idx: int
+    ) -> None:
+        pl_module.set_tau(self.tau_at(trainer.global_step, self._total_steps(trainer)))
+
+
+class AugmentationSchedule(Callback):
+    """Tells the datamodule the current step so its workers can stage the augmentation.
+
+    Calls ``datamodule.set_global_step(trainer.global_step)`` at the start of training (also
+    after a resume, when ``global_step`` is restored) and before every step. Geometric
+    augmentation starts at the datamodule's ``geometric_aug_start_step`` unless
+    ``geometric_start_step`` overrides it here.
+
+    Args:
+        geometric_start_step: optional override of the datamodule's start step.
+    """
+
+    def __init__(self, geometric_start_step: int | None = None) -> None:
+        self.geometric_start_step = geometric_start_step
+
+    @staticmethod
+    def _datamodule(trainer: Trainer) -> Any:
+        return getattr(trainer, "datamodule", None)
+
+    def _push(self, trainer: Trainer) -> None:
+        dm = self._datamodule(trainer)
+        if dm is not None and hasattr(dm, "set_global_step"):
+            dm.set_global_step(int(trainer.global_step))
+
+    def setup(self, trainer: Trainer, pl_module: LightningModule, stage: str) -> None:
+        dm = self._datamodule(trainer)
+        if self.geometric_start_step is not None and dm is not None:
+            if hasattr(dm, "geometric_aug_start_step"):
+                dm.geometric_aug_start_step = int(self.geometric_start_step)
+            else:
+                rank_zero_warn("datamodule has no geometric_aug_start_step; override ignored")
+
+    def on_train_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        self._push(trainer)
+
+    def on_train_batch_start(
+        self, trainer: Trainer, pl_module: LightningModule, batch: Any, batch_idx: int
+    ) -> None:
+        self._push(trainer)
+
+
+def _gather_objects(items: list[Any]) -> list[Any]:
+    """Concatenate per-rank lists on every rank (identity without torch.distributed)."""
+    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
+        return items
+    gathered: list[list[Any] | None] = [None] * dist.get_world_size()
+    dist.all_gather_object(gathered, items)
+    return [x for part in gathered for x in (part or [])]
+
+
+class PnPValidation(Callback):
+    """Single-view pose accuracy on held-out instances, through a per-category convention mapping.
+
+    Collects the per-view outputs of ``CanonModule.validation_step`` on two loaders: the
+    *mapping* loader (training sequences with their ground truth) fits one mapping ``B_c`` per
+    category with ``R_gt ~ R_pred @ B_c`` (symmetry-aware, robust; failed poses left out); the
+    *evaluation* loader (held-out instances) is scored after mapping with the symmetry-aware
+    geodesic error, failures counting as 180 deg. Logged (identical on every rank):
+
+    - ``val/acc30``, ``val/acc15``, ``val/median_deg`` (all views pooled),
+      ``val/category_acc30`` (mean over categories), ``val/acc30/<cat>``, ``val/median_deg/<cat>``;
+    - ``val/pnp_ok``: fraction of evaluation views with a pose;
+    - ``val/mapping_acc30``: the mapping set scored with its own mapping (frame agreement of
+      the training sequences);
+    - ``val/oracle_acc30``: ORACLE, per category the best of the 24 cube rotations chosen ON the
+      evaluation set (the research code's protocol; an upper bound, not a transfer number).
+
+    Args:
+        mapping_dataloader_idx: index of the mapping loader among the validation loaders.
+        eval_dataloader_idx: index of the evaluation loader.
+        per_category: also log per-category numbers.
+        oracle: also log the oracle number.
+        inlier_deg: inlier threshold of the robust mapping fit.
+        prefix: metric prefix.
+    """
+
+    def __init__(
+        self,
+        mapping_dataloader_idx: int = 0,
+        eval_dataloader_idx: int = 1,
+        per_category: bool = True,
+        oracle: bool = True,
+        inlier_deg: float = 30.0,
+        prefix: str = "val",
+    ) -> None:
+        self.mapping_dataloader_idx = mapping_dataloader_idx
+        self.eval_dataloader_idx = eval_dataloader_idx
+        self.per_category = per_category
+        self.oracle = oracle
+        self.inlier_deg = inlier_deg
+        self.prefix = prefix
+        self._mapping_idx = mapping_dataloader_idx
+        self._eval_idx = eval_dataloader_idx
+        self._outputs: dict[int, list[dict[str, Any]]] = {}
+        self.last_metrics: dict[str, float] = {}
+
+    def _reset(self) -> None:
+        self._outputs = {}
+
+    def _resolve_indices(self, trainer: Trainer) -> None:
+        """Use the datamodule's loader names (``val_loader_names``) when it declares them."""
+        names = getattr(getattr(trainer, "datamodule", None), "val_loader_names", None)
+        if names is None:
+            self._mapping_idx, self._eval_idx = (
+                self.mapping_dataloader_idx,
+                self.eval_dataloader_idx,
+            )
+            return
+        names = list(names)
+        self._eval_idx = names.index("val") if "val" in names else self.eval_dataloader_idx
+        self._mapping_idx = names.index("mapping") if "mapping" in names else -1
+
+    def on_validation_epoch_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        self._resolve_indices(trainer)
+        self._reset()
+
+    def on_test_epoch_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        # The test loader holds held-out sequences; their own predictions fit the mapping
+        # (reported under the test prefix; an optimistic number, like the oracle).
+        self._mapping_idx, self._eval_idx = 0, 0
+        self._reset()
+
+    def _collect(self, outputs: Any, dataloader_idx: int) -> None:
+        if not isinstance(outputs, dict) or "R_pred" not in outputs or "R_gt" not in outputs:
+            return
+        n = outputs["R_pred"].shape[0]
+        row = {
+            "R_pred": outputs["R_pred"].double(),
+            "R_gt": outputs["R_gt"].double(),
+            "ok": outputs["ok"].bool(),
+            "symmetry": outputs.get("symmetry", torch.ones(n, dtype=torch.long)),
+            "category": outputs.get(schema.BATCH_CATEGORY, ["all"] * n),
+        }
+        self._outputs.setdefault(dataloader_idx, []).append(row)
+
+    def on_validation_batch_end(
+        self,
+        trainer: Trainer,
+        pl_module: LightningModule,
+        outputs: Any,
+        batch: Any,
+        batch_idx: int,
+        dataloader_idx: int = 0,
+    ) -> None:
+        self._collect(outputs, dataloader_idx)
+
+    def on_test_batch_end(
+        self,
+        trainer: Trainer,
+        pl_module: LightningModule,
+        outputs: Any,
+        batch: Any,
+        batch_idx: int,
+        dataloader_idx: int = 0,
+    ) -> None:
+        self._collect(outputs, dataloader_idx)
+
+    @staticmethod
+    def _concat(rows: list[dict[str, Any]]) -> dict[str, Any] | None:
+        if not rows:
+            return None
+        return {
+            "R_pred": torch.cat([r["R_pred"] for r in rows]),
+            "R_gt": torch.cat([r["R_gt"] for r in rows]),
+            "ok": torch.cat([r["ok"] for r in rows]),
+            "symmetry": torch.cat([torch.as_tensor(r["symmetry"]).long() for r in rows]),
+            "category": [c for r in rows for c in r["category"]],
+        }
+
+    def compute(self, prefix: str | None = None) -> dict[str, float]:
+        """Metrics from everything collected so far (gathered over ranks).
+
+        Args:
+            prefix: metric prefix; ``self.prefix`` when None.
+        """
+        from lightning_canon.eval.mapping import (
+            apply_category_mappings,
+            fit_category_mappings,
+            oracle_cube_mapping,
+        )
+        from lightning_canon.eval.metrics import summarize, symmetric_rotation_error_deg
+
+        ev = self._concat(_gather_objects(self._outputs.get(self._eval_idx, [])))
+        mp = self._concat(_gather_objects(self._outputs.get(self._mapping_idx, [])))
+        if ev is None:
+            return {}
+        p = prefix or self.prefix
+        eye = torch.eye(3, dtype=torch.float64)
+
+        def symmetry_table(data: dict[str, Any]) -> dict[str, int]:
+            return {
+                c: int(s) for c, s in zip(data["category"], data["symmetry"].tolist(), strict=True)
+            }
+
+        def errors_after(data: dict[str, Any], mappings: dict[str, Tensor]) -> Tensor:
+            R = apply_category_mappings(data["R_pred"], data["category"], mappings, default=eye)
+            err = symmetric_rotation_error_deg(data["R_gt"], R, data["symmetry"])
+            return torch.where(data["ok"], err, torch.full_like(err, float("nan")))
+
+        mappings: dict[str, Tensor] = {}
+        metrics: dict[str, float] = {}
+        if mp is not None and bool(mp["ok"].any()):
+            ok = mp["ok"]
+            cats = [c for c, o in zip(mp["category"], ok.tolist(), strict=True) if o]
+            mappings = fit_category_mappings(
+                mp["R_pred"][ok],
+                mp["R_gt"][ok],
+                cats,
+                symmetry_table(mp),
+                inlier_deg=self.inlier_deg,
+            )
+            mp_summary = summarize(errors_after(mp, mappings), mp["category"])
+            metrics[f"{p}/mapping_acc30"] = mp_summary["overall/acc30"]
+        else:
+            rank_zero_warn("PnPValidation: no mapping poses; the identity mapping is used")
+
+        summary = summarize(errors_after(ev, mappings), ev["category"])
+        metrics[f"{p}/acc30"] = summary["overall/acc30"]
+        metrics[f"{p}/acc15"] = summary["overall/acc15"]
+        metrics[f"{p}/median_deg"] = summary["overall/median"]
+        metrics[f"{p}/category_acc30"] = summary["category_mean/acc30"]
+        metrics[f"{p}/pnp_ok"] = float(ev["ok"].double().mean())
+        if self.per_category:
+            for cat in sorted(set(ev["category"])):
+                metrics[f"{p}/acc30/{cat}"] = summary[f"{cat}/acc30"]
+                metrics[f"{p}/median_deg/{cat}"] = summary[f"{cat}/median"]
+        if self.oracle:
+            hits, count = 0.0, 0
+            for cat in sorted(set(ev["category"])):
+                sel = torch.tensor([c == cat for c in ev["category"]], dtype=torch.bool)
+                R_pred = torch.where(ev["ok"][sel][:, None, None], ev["R_pred"][sel], eye)
+                R_gt = ev["R_gt"][sel]
+                sym = ev["symmetry"][sel]
+                best = oracle_cube_mapping(R_pred, R_gt, sym, criterion="acc30")
+                err = symmetric_rotation_error_deg(R_gt, R_pred @ best.B, sym)
+                err = torch.where(ev["ok"][sel], err, torch.full_like(err, 180.0))
+                hits += float((err <= 30.0).double().sum())
+                count += int(sel.sum())
+            metrics[f"{p}/oracle_acc30"] = hits / max(1, count)
+        return metrics
+
+    def _finish(self, pl_module: LightningModule, prefix: str | None = None) -> None:
+        metrics = self.compute(prefix)
+        self.last_metrics = metrics
+        for name, value in metrics.items():
+            pl_module.log(name, float(value) if math.isfinite(value) else 0.0, sync_dist=False)
+        self._reset()
+
+    def on_validation_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        if trainer.sanity_checking:
+            self._reset()
+            return
+        self._finish(pl_module)
+
+    def on_test_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        self._finish(pl_module, prefix="test")
+
+
+def _vertex_colors(points: Tensor, scale: float) -> Tensor:
+    """(..., 3) mesh-frame points -> (..., 3) RGB in [0, 1] (x -> R, y -> G, z -> B)."""
+    return (points / (2.0 * scale) + 0.5).clamp(0.0, 1.0)
+
+
+def _upsample(img: np.ndarray, size: int) -> np.ndarray:
+    from PIL import Image
+
+    return np.asarray(Image.fromarray(img).resize((size, size), Image.NEAREST))
+
+
+def _draw_axes(
+    crop: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray, length: float, ok: bool
+) -> np.ndarray:
+    """Draw the cube frame's axes (x red, y green, z blue) projected with ``K [R | t]``."""
+    from PIL import Image, ImageDraw
+
+    img = Image.fromarray(crop)
+    if not ok:
+        return np.asarray(img)
+    draw = ImageDraw.Draw(img)
+    pts = np.concatenate([np.zeros((1, 3)), np.eye(3) * length], 0)  # (4, 3)
+    cam = pts @ R.T + t
+    if (cam[:, 2] <= 1e-6).any():
+        return np.asarray(img)
+    uv = (cam @ K.T)[:, :2] / cam[:, 2:3]
+    for i, color in enumerate([(255, 0, 0), (0, 255, 0), (0, 96, 255)]):
+        draw.line([tuple(uv[0]), tuple(uv[i + 1])], fill=color, width=2)
+    return np.asarray(img)
+
+
+class CorrespondenceImageLogger(Callback):
+    """Every ``every_n_steps`` steps, log correspondence maps and predicted axes of a few crops.
+
+    One row per crop: the crop, the predicted correspondence colours (vertex xyz -> RGB) inside
+    the predicted mask, the target colours of that step (rendered under the aligned camera),
+    and the crop with the predicted cube axes. Sent to every configured logger: TensorBoard
+    (``add_image``), W&B (``log_image``), otherwise PNG files under
+    ``<log_dir>/images/`` (CSV logger).
+
+    Args:
+        every_n_steps: logging period in optimiser steps.
+        num_images: crops shown.
+        size: side length of each panel in pixels.
+    """
+
+    def __init__(self, every_n_steps: int = 200, num_images: int = 4, size: int = 128) -> None:
+        self.every_n_steps = every_n_steps
+        self.num_images = num_images
+        self.size = size
+
+    def render(self, pl_module: LightningModule, batch: dict[str, Any]) -> np.ndarray:
+        """The (rows * size, 4 * size, 3) uint8 panel for the first crops of ``batch``."""
+        images = batch[schema.BATCH_IMAGE].flatten(0, 1)[: self.num_images]
+        K = batch[schema.BATCH_K].flatten(0, 1)[: self.num_images]
+        was_training = pl_module.training
+        pl_module.eval()
+        try:
+            pose = pl_module.predict_pose(images, K)
+        finally:
+            pl_module.train(was_training)
+        n, _, H, W = images.shape
+        scale = float(pl_module.vertices.abs().max())
+        pred = _vertex_colors(pose["points3d"], scale) * pose["mask"][..., None]
+        targets = pl_module.last_targets
+        rows = []
+        s = self.size
+        for i in range(n):
+            crop = (images[i].permute(1, 2, 0).clamp(0, 1).cpu().numpy() * 255).astype(np.uint8)
+            crop_big = _upsample(crop, s)
+            pred_img = _upsample((pred[i].cpu().numpy() * 255).astype(np.uint8), s)
+            if "labels" in targets and i < targets["labels"].shape[0]:
+                lab = pl_module.vertices[targets["labels"][i]]
+                tgt = _vertex_colors(lab, scale) * targets["mask"][i][..., None]
+                tgt_img = _upsample((tgt.cpu().numpy() * 255).astype(np.uint8), s)
+            else:
+                tgt_img = np.zeros_like(pred_img)
+            K_big = K[i].double().cpu().numpy().copy()
+            K_big[:2] *= np.array([[s / W], [s / H]])
+            axes = _draw_axes(
+                crop_big,
+                K_big,
+                pose["R"][i].double().cpu().numpy(),
+                pose["t"][i].double().cpu().numpy(),
+                length=scale * 1.5,
+                ok=bool(pose["ok"][i]),
+            )
+            rows.append(np.concatenate([crop_big, pred_img, tgt_img, axes], axis=1))
+        return np.concatenate(rows, axis=0)
+
+    def on_train_batch_end(
+        self,
+        trainer: Trainer,
+        pl_module: LightningModule,
+        outputs: Any,
+        batch: Any,
+        batch_idx: int,
+    ) -> None:
+        step = trainer.global_step
+        if self.every_n_steps <= 0 or step % self.every_n_steps != 0 or not trainer.is_global_zero:
+            return
+        panel = self.render(pl_module, batch)
+        self.log_panel(trainer, panel, step)
+
+    @staticmethod
+    def log_panel(trainer: Trainer, panel: np.ndarray, step: int) -> None:
+        """Send a (H, W, 3) uint8 panel to every logger of ``trainer``."""
+        from lightning.pytorch.loggers import TensorBoardLogger, WandbLogger
+
+        saved = False
+        for logger in trainer.loggers:
+            if isinstance(logger, TensorBoardLogger):
+                logger.experiment.add_image(
+                    "train/correspondences", panel, global_step=step, dataformats="HWC"
+                )
+            elif isinstance(logger, WandbLogger):
+                logger.log_image(key="train/correspondences", images=[panel], step=step)
+            elif not saved and getattr(logger, "log_dir", None):
+                from PIL import Image
+
+                folder = os.path.join(logger.log_dir, "images")
+                os.makedirs(folder, exist_ok=True)
+                Image.fromarray(panel).save(os.path.join(folder, f"correspondences_{step:07d}.png"))
+                saved = True

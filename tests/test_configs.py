@@ -1,0 +1,97 @@
+"""Every YAML under configs/ parses through the real CLI parser; diffs stack onto both bases."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from lightning_canon.training.cli import main
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+BASES = ["demo.yaml", "paper.yaml"]
+DIFFS = sorted(str(p.relative_to(CONFIGS)) for p in CONFIGS.rglob("*.yaml") if p.name not in BASES)
+
+
+@pytest.fixture(autouse=True)
+def _env(monkeypatch):
+    monkeypatch.setenv("DINOV3_WEIGHTS", "/path/to/dinov3-vitl16")
+    monkeypatch.setattr(sys, "argv", ["train.py"])
+
+
+def resolved(*files: str) -> dict:
+    """The fully resolved ``fit`` config of the stacked files, as printed by --print_config."""
+    args = ["fit"]
+    for f in files:
+        args += ["--config", str(CONFIGS / f)]
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), pytest.raises(SystemExit) as exit_info:
+        main([*args, "--print_config"])
+    assert exit_info.value.code in (0, None), out.getvalue()
+    return yaml.safe_load(out.getvalue())
+
+
+def test_there_are_configs_to_check():
+    assert {"trainer/cpu.yaml", "trainer/gpu.yaml", "trainer/ddp_4gpu.yaml"} <= set(DIFFS)
+    assert {f"ablations/{n}.yaml" for n in ("sphere", "no_pca", "no_alignment", "k2", "k1")} <= set(
+        DIFFS
+    )
+
+
+@pytest.mark.parametrize("base", BASES)
+def test_base_parses_fully_resolved(base):
+    cfg = resolved(base)
+    assert "${" not in yaml.safe_dump(cfg)
+    model = cfg["model"]["init_args"]
+    M = 6 * model["n_per_edge"] ** 2 - 12 * model["n_per_edge"] + 8
+    assert model["net"]["init_args"]["num_vertices"] == M
+    assert cfg["trainer"]["gradient_clip_val"] == 1.0
+
+
+def test_paper_base_matches_the_paper():
+    cfg = resolved("paper.yaml")
+    model, data, trainer = cfg["model"]["init_args"], cfg["data"]["init_args"], cfg["trainer"]
+    assert model["n_per_edge"] == 14 and model["net"]["init_args"]["num_vertices"] == 1016
+    backbone = model["net"]["init_args"]["backbone"]
+    assert backbone["class_path"].endswith("DINOv3Backbone")
+    assert backbone["init_args"]["weights"] == "/path/to/dinov3-vitl16"
+    assert backbone["init_args"]["layers"] == [6, 14, 18, 23]
+    assert data["crop_size"] == 256 and data["views_per_group"] == 4
+    assert data["groups_per_batch"] == 8 and trainer["devices"] == 4
+    assert trainer["precision"] == "bf16-mixed" and trainer["max_epochs"] == 15
+    assert model["lr"] == 1e-4 and model["lora_lr"] == 1e-5 and model["weight_decay"] == 0.05
+
+
+@pytest.mark.parametrize("base", BASES)
+@pytest.mark.parametrize("diff", DIFFS)
+def test_diff_stacks_onto_base(base, diff):
+    cfg = resolved(base, diff)
+    model, data = cfg["model"]["init_args"], cfg["data"]["init_args"]
+    expected = {
+        "ablations/sphere.yaml": lambda: model["mesh"] == "sphere",
+        "ablations/no_pca.yaml": lambda: data["pca_alignment"] is False,
+        "ablations/no_alignment.yaml": lambda: model["aligner"]["init_args"]["strategy"] == "none",
+        "ablations/k2.yaml": lambda: data["views_per_group"] == 2,
+        "ablations/k1.yaml": lambda: data["views_per_group"] == 1,
+        "trainer/cpu.yaml": lambda: cfg["trainer"]["accelerator"] == "cpu",
+        "trainer/gpu.yaml": lambda: cfg["trainer"]["precision"] == "bf16-mixed",
+        "trainer/ddp_4gpu.yaml": lambda: cfg["trainer"]["devices"] == 4,
+        "trainer/multinode.yaml": lambda: cfg["trainer"]["num_nodes"] == 2,
+    }
+    assert expected.get(diff, lambda: True)(), diff
+    # The rest of the base survives the diff.
+    assert model["net"]["class_path"].endswith("CanonNet")
+
+
+@pytest.mark.parametrize("diff", [None, "ablations/sphere.yaml", "ablations/no_alignment.yaml"])
+def test_demo_config_instantiates(diff):
+    args = ["--config", str(CONFIGS / "demo.yaml")]
+    if diff:
+        args += ["--config", str(CONFIGS / diff)]
+    cli = main(args, run=False)
+    assert cli.model.num_vertices == cli.model.net.num_vertices
+    assert cli.datamodule.views_per_group == 4

@@ -1,0 +1,120 @@
+"""Schedules, PnP validation aggregation and the image logger."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+from training_helpers import fake_batch, tiny_net
+
+from lightning_canon.geometry.rotations import random_rotation, rotation_y
+from lightning_canon.training import (
+    AugmentationSchedule,
+    CanonModule,
+    CorrespondenceImageLogger,
+    PnPValidation,
+    TemperatureSchedule,
+)
+from lightning_canon.training.callbacks import temperature_at
+
+
+def test_temperature_schedule_follows_the_paper():
+    assert temperature_at(0.0) == pytest.approx(0.20)
+    assert temperature_at(0.15) == pytest.approx((0.20 + 0.17) / 2)
+    assert temperature_at(0.3) == pytest.approx(0.17)
+    assert temperature_at(0.55) == pytest.approx((0.17 + 0.13) / 2)
+    assert temperature_at(0.8) == pytest.approx(0.13)
+    assert temperature_at(1.0) == pytest.approx(0.10)
+    taus = [temperature_at(t) for t in np.linspace(0, 1, 101)]
+    assert all(a >= b - 1e-12 for a, b in zip(taus[:-1], taus[1:], strict=True))
+    with pytest.raises(ValueError):
+        temperature_at(0.5, boundaries=(0.5,), values=(0.2, 0.1))
+
+
+def test_temperature_callback_sets_tau_from_the_step():
+    module = SimpleNamespace(tau=None)
+    module.set_tau = lambda v: setattr(module, "tau", v)
+    trainer = SimpleNamespace(global_step=0, estimated_stepping_batches=11, max_steps=11)
+    cb = TemperatureSchedule()
+    cb.on_train_start(trainer, module)
+    assert module.tau == pytest.approx(0.2)
+    trainer.global_step = 10
+    cb.on_train_batch_start(trainer, module, None, 0)
+    assert module.tau == pytest.approx(0.1)
+
+
+def test_augmentation_schedule_pushes_the_step():
+    seen = []
+    dm = SimpleNamespace(set_global_step=seen.append, geometric_aug_start_step=7500)
+    trainer = SimpleNamespace(global_step=42, datamodule=dm)
+    cb = AugmentationSchedule(geometric_start_step=10)
+    cb.setup(trainer, None, "fit")
+    cb.on_train_start(trainer, None)
+    trainer.global_step = 43
+    cb.on_train_batch_start(trainer, None, None, 0)
+    assert seen == [42, 43] and dm.geometric_aug_start_step == 10
+
+
+def _outputs(R_gt, R_pred, ok, cats, sym):
+    return {
+        "R_pred": R_pred.float(),
+        "R_gt": R_gt.float(),
+        "ok": ok,
+        "symmetry": torch.as_tensor(sym),
+        "category": cats,
+    }
+
+
+def test_pnp_validation_maps_conventions_per_category():
+    g = torch.Generator().manual_seed(0)
+    n = 40
+    B_car = random_rotation(1, generator=g)[0].double()
+    B_mug = random_rotation(1, generator=g)[0].double()
+    cb = PnPValidation()
+    for idx in (0, 1):  # 0 = mapping loader, 1 = evaluation loader
+        R_gt = random_rotation(n, generator=g).double()
+        cats = ["car"] * (n // 2) + ["mug"] * (n // 2)
+        B = torch.stack([B_car if c == "car" else B_mug for c in cats])
+        R_pred = R_gt @ B.transpose(-1, -2)  # R_gt = R_pred @ B
+        ok = torch.ones(n, dtype=torch.bool)
+        if idx == 1:
+            ok[:4] = False  # failures count as misses
+            R_pred[4:8] = random_rotation(4, generator=g).double()  # and wild outliers
+        cb._collect(_outputs(R_gt, R_pred, ok, cats, [1] * n), idx)
+    metrics = cb.compute()
+    assert metrics["val/acc30"] == pytest.approx(32 / 40, abs=1 / 40)
+    assert metrics["val/pnp_ok"] == pytest.approx(36 / 40)
+    assert metrics["val/mapping_acc30"] == pytest.approx(1.0)
+    assert metrics["val/median_deg"] < 1.0
+    assert "val/acc30/car" in metrics and "val/acc30/mug" in metrics
+    assert metrics["val/oracle_acc30"] <= 1.0
+
+
+def test_pnp_validation_oracle_finds_cube_rotations_and_respects_symmetry():
+    g = torch.Generator().manual_seed(1)
+    n = 16
+    R_gt = random_rotation(n, generator=g).double()
+    cube = rotation_y(torch.tensor(math.pi / 2, dtype=torch.float64))
+    cb = PnPValidation()
+    # No mapping data: the identity mapping is used, the oracle finds the cube rotation.
+    ok = torch.ones(n, dtype=torch.bool)
+    cb._collect(_outputs(R_gt, R_gt @ cube.T, ok, ["b"] * n, [1] * n), 1)
+    metrics = cb.compute()
+    assert metrics["val/acc30"] < 0.5 and metrics["val/oracle_acc30"] == pytest.approx(1.0)
+    # A 180-degree yaw flip is free for a 2-fold symmetric category.
+    cb = PnPValidation()
+    flip = rotation_y(torch.tensor(math.pi, dtype=torch.float64))
+    cb._collect(_outputs(R_gt, R_gt, ok, ["bench"] * n, [2] * n), 0)
+    cb._collect(_outputs(R_gt, R_gt @ flip, ok, ["bench"] * n, [2] * n), 1)
+    assert cb.compute()["val/acc30"] == pytest.approx(1.0)
+
+
+def test_image_logger_renders_a_panel():
+    module = CanonModule(tiny_net(56), n_per_edge=4).eval()
+    batch = fake_batch(B=1, V=3)
+    module.compute_losses(batch)  # fills last_targets
+    panel = CorrespondenceImageLogger(num_images=2, size=64).render(module, batch)
+    assert panel.shape == (2 * 64, 4 * 64, 3) and panel.dtype == np.uint8
