@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import io
 import os
+import re
 import tarfile
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -24,6 +25,7 @@ from lightning_canon.data import schema
 __all__ = ["ShardWriter", "contact_sheet", "read_shard"]
 
 _PARTIAL_SUFFIX = ".partial"
+_PREFIX_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*")
 
 
 class ShardWriter:
@@ -34,13 +36,16 @@ class ShardWriter:
 
     Args:
         out_dir: folder to write into (created if missing).
-        prefix: shard name prefix, e.g. the split name.
+        prefix: shard name prefix, e.g. the split name (letters, digits, ``_`` and ``-``).
         max_samples: samples per shard (the last shard may hold fewer).
     """
 
     def __init__(self, out_dir: str | os.PathLike, prefix: str, max_samples: int = 64) -> None:
         if max_samples < 1:
             raise ValueError(f"max_samples must be >= 1, got {max_samples}")
+        if not _PREFIX_RE.fullmatch(prefix):
+            # The prefix becomes a file name in out_dir: never a path that could leave it.
+            raise ValueError(f"shard prefix must match [A-Za-z0-9][A-Za-z0-9_-]*, got {prefix!r}")
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.prefix = prefix

@@ -14,6 +14,7 @@ geometric-augmentation schedule) and the count of skipped corrupt samples
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Any
 
 import lightning as L
@@ -256,12 +257,20 @@ class SequenceGroupDataModule(L.LightningDataModule):
     # -- set-up ----------------------------------------------------------------------------------
 
     def prepare_data(self) -> None:
-        """Generate the synthetic dataset when configured and the training shards are missing."""
+        """Generate the synthetic dataset when configured and missing or incomplete.
+
+        Incomplete means: the training shards are missing, or the generator's ``manifest.json``
+        (written last) is, as after a generation that was interrupted.
+        """
         if self.synthetic is None:
             return
+        out_dir = self.synthetic.get("out_dir")
+        complete = out_dir is not None and (Path(out_dir) / "manifest.json").is_file()
         try:
             expand_shards(self.train_shards)
         except FileNotFoundError:
+            complete = False
+        if not complete:
             from data_prep.synthetic import generate_dataset  # only the demo path needs it
 
             generate_dataset(**self.synthetic)

@@ -18,9 +18,9 @@ Stream of one reader (one DataLoader worker of one rank)::
   samples ``j`` with ``j % n == p`` (and ``j < max_groups``).
 * **Safety**: :func:`lightning_canon.data.schema.decode_sample` refuses pickles and unknown types
   (:class:`~lightning_canon.data.schema.UnsafeShardError` propagates: a shard holding one is
-  refused). A corrupt member (bad JPEG, truncated tar, missing member) skips that sample or the
-  rest of that shard with a :class:`CorruptSampleWarning`, counted in a :class:`SkipCounter`
-  shared by all workers.
+  refused). A corrupt member (bad JPEG, truncated tar, missing member, a NaN or infinity in a
+  camera or the cloud) skips that sample or the rest of that shard with a
+  :class:`CorruptSampleWarning`, counted in a :class:`SkipCounter` shared by all workers.
 """
 
 from __future__ import annotations
@@ -320,6 +320,7 @@ class GroupStream(IterableDataset):
                     )
                     sample = subset_views(sample, self.select_views(meta, rng))
                 group = schema.decode_sample(sample, with_ground_truth=self.with_ground_truth)
+                _check_finite(group)
                 example = self.transform(group, rng)
             except schema.UnsafeShardError:
                 raise
@@ -391,6 +392,16 @@ class GroupStream(IterableDataset):
             if batch is None:
                 return
             yield batch
+
+
+def _check_finite(group: schema.SequenceGroup) -> None:
+    """Raise ValueError naming the first camera or cloud array holding a NaN or an infinity.
+
+    A non-finite camera would make the whole step's loss NaN; skipping the group here is cheaper.
+    """
+    for name in ("K", "R_cam_seq", "t_cam_seq", "points"):
+        if not np.isfinite(getattr(group, name)).all():
+            raise ValueError(f"{name} holds non-finite values")
 
 
 def _take_while_below(samples: Iterator[dict], limit: float) -> Iterator[dict]:

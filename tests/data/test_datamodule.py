@@ -152,6 +152,7 @@ def test_prepare_data_generates_synthetic_when_missing(tmp_path, monkeypatch):
     def generate_dataset(out_dir, **kw):
         calls.append(kw)
         write_shards(out_dir, "train", shards=1, groups_per_shard=2, V=4, size=32, P=20)
+        (Path(out_dir) / "manifest.json").write_text("{}")  # written last by the generator
         return {}
 
     monkeypatch.setitem(
