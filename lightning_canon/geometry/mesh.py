@@ -285,13 +285,15 @@ def nearest_vertex(points: Tensor, vertices: Tensor) -> Tensor:
         raise ValueError(f"vertices must have shape (M, 3), got {tuple(vertices.shape)}")
     dtype = torch.promote_types(points.dtype, vertices.dtype)
     directions = torch.nn.functional.normalize(vertices.to(points.device, dtype), dim=-1)
-    flat = torch.nn.functional.normalize(points.reshape(-1, 3).to(dtype), dim=-1)  # (N, 3)
+    flat = points.reshape(-1, 3).to(dtype)  # (N, 3)
+    out = torch.zeros(flat.shape[0], dtype=torch.int64, device=flat.device)
+    # Only non-zero points are scored: rendered labels are zero off the object (often half
+    # the pixels), and the (N, M) cosine table plus its argmax is the whole cost.
+    used = (flat != 0).any(dim=-1).nonzero()[:, 0]  # (N',)
+    flat = torch.nn.functional.normalize(flat.index_select(0, used), dim=-1)  # (N', 3)
     chunk = max(1, _NEAREST_CHUNK_ELEMENTS // max(1, directions.shape[0]))
-    labels = [
-        (part @ directions.T).argmax(dim=-1)  # (chunk, M) -> (chunk,)
-        for part in flat.split(chunk)
-    ]
-    out = torch.cat(labels) if labels else flat.new_zeros(0, dtype=torch.int64)
+    for part, index in zip(flat.split(chunk), used.split(chunk), strict=True):
+        out[index] = (part @ directions.T).argmax(dim=-1)  # (chunk, M) -> (chunk,)
     return out.reshape(points.shape[:-1])
 
 

@@ -173,7 +173,9 @@ def _face_tables(
             ``v_c = v + 0.5``; then ``S / D`` (3), the inverse-depth plane ``1 / z = (S / D) . p``.
     """
     tri = q.index_select(1, faces.reshape(-1)).unflatten(1, (-1, 3))  # (B, F, 3 corners, 3 xyz)
-    tri = tri.permute(2, 3, 0, 1).reshape(3, 3, -1)  # (3 corners, 3 xyz, N)
+    # contiguous: the merged (B, F) axis of the permuted view has stride 9, and every
+    # elementwise op below on such strided rows runs several times slower
+    tri = tri.permute(2, 3, 0, 1).reshape(3, 3, -1).contiguous()  # (3 corners, 3 xyz, N)
     corner = tuple(tuple(tri[k].unbind(0)) for k in range(3))
     edges = [_cross(corner[1], corner[2]), _cross(corner[2], corner[0])]
     edges.append(_cross(corner[0], corner[1]))
@@ -188,7 +190,7 @@ def _face_tables(
     a, b, c = lines.unbind(1)  # (4, N) each
 
     tri_z = z.index_select(1, faces.reshape(-1)).unflatten(1, (-1, 3))  # (B, F, 3)
-    tri_z = tri_z.permute(2, 0, 1).reshape(3, -1)  # (3 corners, N)
+    tri_z = tri_z.permute(2, 0, 1).reshape(3, -1).contiguous()  # (3 corners, N)
     in_front = tri_z >= eps
     all_front = in_front.all(0)
     drawable = in_front.any(0) & (det > 0) & torch.isfinite(det)

@@ -1,0 +1,356 @@
+"""The demo training step broken down, the network's achieved FLOP/s, and the matmul peak.
+
+The step is measured from the outside, on a real batch of the real DataModule at the demo
+settings (``configs/demo.yaml``), by calling the pieces ``CanonModule.compute_losses`` is made
+of, each timed alone as the median of ``repeats`` runs of process CPU time (one intra-op
+thread by default, so that CPU time equals the single-core time however loaded the machine):
+
+- ``network``: ``net(images, vertices)`` forward, then backward from the two outputs with fixed
+  upstream gradients (the loss's own backward is in ``labels_loss``);
+- ``alignment``: ``aligner(...)`` (correspondence statistics + batched RANSAC Wahba);
+- ``rasterize``: the two renders of the step (SfM cameras, aligned cameras);
+- ``labels_loss``: ``nearest_vertex`` labels, correspondence CE and mask loss, forward and
+  backward down to the network outputs;
+- ``optimizer``: gradient clipping and one AdamW step;
+- ``data_wait``: wall time the step blocks in ``next(loader)`` while a real loop of full steps
+  runs with the demo's loader workers.
+
+``full_step`` times ``compute_losses`` + backward as a whole, a check on the sum of the parts.
+"""
+
+from __future__ import annotations
+
+import importlib
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+import yaml
+from torch.utils.flop_counter import FlopCounterMode
+
+DEMO_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "demo.yaml"
+
+
+def instantiate(node: Any) -> Any:
+    """Build objects from a LightningCLI-style ``class_path`` / ``init_args`` tree.
+
+    Args:
+        node: a parsed YAML node; dicts with ``class_path`` become instances (their
+            ``init_args`` built recursively), other dicts and lists are built element-wise.
+
+    Returns:
+        The built object.
+    """
+    if isinstance(node, dict) and "class_path" in node:
+        module, name = node["class_path"].rsplit(".", 1)
+        cls = getattr(importlib.import_module(module), name)
+        return cls(**{k: instantiate(v) for k, v in (node.get("init_args") or {}).items()})
+    if isinstance(node, dict):
+        return {k: instantiate(v) for k, v in node.items()}
+    if isinstance(node, list):
+        return [instantiate(v) for v in node]
+    return node
+
+
+def load_config(path: str | Path = DEMO_CONFIG) -> dict[str, Any]:
+    """Parse a training config (YAML) into a dict."""
+    with open(path) as f:
+        return yaml.safe_load(f)
+
+
+def build_module(config: dict[str, Any], **model_overrides: Any) -> torch.nn.Module:
+    """The config's ``CanonModule`` (random initialisation), ``model.init_args`` overridden."""
+    model = dict(config["model"])
+    model["init_args"] = {**model["init_args"], **model_overrides}
+    return instantiate(model)
+
+
+def ensure_data(config: dict[str, Any]) -> None:
+    """Generate the config's synthetic dataset if its training shards are missing.
+
+    The same ``prepare_data`` that ``train.py fit`` runs (no-op when the shards exist).
+    """
+    instantiate(config["data"]).prepare_data()
+
+
+def build_datamodule(config: dict[str, Any], **overrides: Any):
+    """The config's DataModule (no synthetic generation), ``data.init_args`` overridden."""
+    data = dict(config["data"])
+    args = {k: v for k, v in data["init_args"].items() if k != "synthetic"}
+    args.update(overrides)
+    dm = instantiate({"class_path": data["class_path"], "init_args": args})
+    dm.setup("fit")
+    return dm
+
+
+def median_cpu_ms(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
+    """Median process CPU time of ``fn()`` in milliseconds, after ``warmup`` calls."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        start = time.process_time()
+        fn()
+        times.append(1e3 * (time.process_time() - start))
+    return statistics.median(times)
+
+
+def bench_matmul(size: int = 2048, repeats: int = 3) -> dict[str, float]:
+    """Plain fp32 matrix-multiply FLOP/s of this machine at the current thread count.
+
+    Args:
+        size: side of the square matrices.
+        repeats: timed products (median; CPU time divided by the thread count is not used:
+            with one thread, process CPU time is the single-core time).
+
+    Returns:
+        ``matmul_gflops`` (from wall time), ``matmul_cpu_gflops`` (from process CPU time, per
+        thread), ``size``, ``threads``.
+    """
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(size, size, generator=g)
+    b = torch.randn(size, size, generator=g)
+    a @ b
+    wall, cpu = [], []
+    for _ in range(repeats):
+        start, cpu_start = time.perf_counter(), time.process_time()
+        a @ b
+        wall.append(time.perf_counter() - start)
+        cpu.append(time.process_time() - cpu_start)
+    flops = 2.0 * size**3
+    threads = torch.get_num_threads()
+    return {
+        "matmul_gflops": flops / statistics.median(wall) / 1e9,
+        "matmul_cpu_gflops": flops * threads / statistics.median(cpu) / 1e9,
+        "size": size,
+        "threads": threads,
+    }
+
+
+def _network_pass(module, images: torch.Tensor) -> Callable[[], None]:
+    """Forward + backward of the network alone, with fixed upstream gradients."""
+    with torch.no_grad():
+        out = module(images)
+    g = torch.Generator().manual_seed(0)
+    grad_cos = torch.randn(out["cos_logits"].shape, generator=g) * 1e-3
+    grad_mask = torch.randn(out["mask_logits"].shape, generator=g) * 1e-3
+
+    def run() -> None:
+        module.net.zero_grad(set_to_none=True)
+        out = module(images)
+        torch.autograd.backward([out["cos_logits"], out["mask_logits"]], [grad_cos, grad_mask])
+
+    return run
+
+
+def count_network_flops(module, images: torch.Tensor) -> int:
+    """FLOPs of one network forward + backward (``FlopCounterMode``: matmuls, convs, attention)."""
+    run = _network_pass(module, images)
+    with FlopCounterMode(display=False) as counter:
+        run()
+    return int(counter.get_total_flops())
+
+
+def step_parts(module, batch: dict[str, Any]) -> dict[str, Callable[[], object]]:
+    """Callables for the pieces of ``CanonModule.compute_losses`` on one batch.
+
+    Mirrors the module's step (DESIGN 7-8): every callable runs one piece on inputs the
+    earlier pieces produced once, here, so each can be timed alone.
+
+    Args:
+        module: a ``CanonModule`` in train mode.
+        batch: a collated training batch (``lightning_canon.data.schema`` keys).
+
+    Returns:
+        dict of zero-argument callables: ``network``, ``alignment``, ``rasterize``,
+        ``labels_loss``, ``full_step``.
+    """
+    from lightning_canon.data import schema
+    from lightning_canon.geometry.mesh import nearest_vertex
+    from lightning_canon.geometry.pnp import feature_grid_intrinsics
+    from lightning_canon.losses import correspondence_loss, mask_loss
+    from lightning_canon.training.alignment import aligned_cameras, valid_on_grid
+
+    images = batch[schema.BATCH_IMAGE]
+    B, V, _, H, W = images.shape
+    flat_images = images.flatten(0, 1)  # (B*V, 3, H, W)
+    with torch.no_grad():
+        out = module(flat_images)
+    cos = out["cos_logits"]  # (B*V, M, h, w)
+    M, h, w = cos.shape[1:]
+    K_feat = feature_grid_intrinsics(batch[schema.BATCH_K].flatten(0, 1).float(), (H, W), (h, w))
+    valid = valid_on_grid(batch[schema.BATCH_VALID].flatten(0, 1), (h, w))
+    R_cam_seq = batch[schema.BATCH_R].float()
+    t = batch[schema.BATCH_T].flatten(0, 1).float()
+    seq = module._render(K_feat, R_cam_seq.flatten(0, 1), t, (h, w))
+
+    def alignment():
+        return module.aligner(
+            cos.view(B, V, M, h, w),
+            module.tau,
+            module.vertices,
+            seq.points.view(B, V, h, w, 3),
+            (seq.mask & valid).view(B, V, h, w),
+            step=0,
+        )
+
+    align = alignment()
+    R_cam_cube = aligned_cameras(R_cam_seq, align.R_cube_seq).flatten(0, 1)
+    cube = module._render(K_feat, R_cam_cube, t, (h, w))
+
+    def rasterize_both():
+        module._render(K_feat, R_cam_seq.flatten(0, 1), t, (h, w))
+        return module._render(K_feat, R_cam_cube, t, (h, w))
+
+    hp = module.hparams
+
+    def labels_loss():
+        labels = nearest_vertex(cube.points, module.vertices)
+        supervised = cube.mask & valid
+        cos_leaf = cos.detach().requires_grad_()
+        mask_leaf = out["mask_logits"].detach().requires_grad_()
+        corr = correspondence_loss(cos_leaf, labels, supervised, module.tau)
+        msk = mask_loss(
+            mask_leaf,
+            cube.mask,
+            valid,
+            band_width=hp.mask_band_width,
+            border=hp.mask_border,
+            other_weight=hp.mask_other_weight,
+        )
+        loss = hp.corr_weight * corr["corr_ce"] + hp.mask_weight * msk["loss"]
+        loss.backward()
+        return loss
+
+    def full_step():
+        module.net.zero_grad(set_to_none=True)
+        module.compute_losses(batch)["loss"].backward()
+
+    return {
+        "network": _network_pass(module, flat_images),
+        "alignment": alignment,
+        "rasterize": rasterize_both,
+        "labels_loss": labels_loss,
+        "full_step": full_step,
+    }
+
+
+def _optimizer_step(module) -> Callable[[], None]:
+    params = [p for p in module.net.parameters() if p.requires_grad]
+    for p in params:
+        p.grad = torch.zeros_like(p)
+    optimizer = torch.optim.AdamW(params, lr=1e-12, weight_decay=0.0)
+
+    def run() -> None:
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        optimizer.step()
+
+    return run
+
+
+def measure_data_wait(module, loader, steps: int, warmup: int = 2) -> dict[str, float]:
+    """Wall time blocked in ``next(loader)`` while full training steps run in between.
+
+    Args:
+        module: the ``CanonModule`` (its ``compute_losses`` + backward is the consumer).
+        loader: the training DataLoader (its workers run concurrently with the steps).
+        steps: timed steps after ``warmup`` (worker start-up excluded).
+        warmup: untimed steps first.
+
+    Returns:
+        ``data_wait_ms`` (median), ``data_wait_mean_ms``, ``loop_step_ms`` (median wall time of
+        wait + step), ``steps``.
+    """
+    iterator = iter(loader)
+    waits, loops = [], []
+    for i in range(warmup + steps):
+        start = time.perf_counter()
+        batch = next(iterator)
+        waited = time.perf_counter() - start
+        module.net.zero_grad(set_to_none=True)
+        module.compute_losses(batch)["loss"].backward()
+        if i >= warmup:
+            waits.append(1e3 * waited)
+            loops.append(1e3 * (time.perf_counter() - start))
+    return {
+        "data_wait_ms": statistics.median(waits),
+        "data_wait_mean_ms": statistics.fmean(waits),
+        "loop_step_ms": statistics.median(loops),
+        "steps": steps,
+    }
+
+
+def bench_step(
+    config: dict[str, Any] | None = None,
+    repeats: int = 5,
+    wait_steps: int = 8,
+    num_workers: int | None = None,
+    data_overrides: dict[str, Any] | None = None,
+    model_overrides: dict[str, Any] | None = None,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """The demo training step broken down, plus the network's FLOP count.
+
+    Args:
+        config: parsed training config; ``None`` reads ``configs/demo.yaml``.
+        repeats: timed runs per piece (median).
+        wait_steps: steps of the data-wait loop (0 skips it).
+        num_workers: loader workers (default: the config's).
+        data_overrides: extra ``data.init_args`` (e.g. smaller batches in tests).
+        model_overrides: extra ``model.init_args``.
+        seed: torch seed of the random initialisation.
+
+    Returns:
+        dict: ``ms`` (per piece, CPU ms, plus ``data_wait`` wall ms), ``share`` (each piece over
+        their sum), ``overhead_share`` (everything beside network and optimiser),
+        ``network_flops``, ``network_gflops`` (achieved, from the network's CPU time and the
+        thread count), ``groups_per_step``, ``consumption_groups_per_s``, ``full_step_ms``,
+        ``threads``, batch shapes.
+    """
+    config = config or load_config()
+    torch.manual_seed(seed)
+    module = build_module(config, **(model_overrides or {}))
+    module.train()
+    overrides = dict(data_overrides or {})
+    if num_workers is not None:
+        overrides["num_workers"] = num_workers
+    dm = build_datamodule(config, **{**overrides, "num_workers": 0})
+    batch = next(iter(dm.train_dataloader()))
+    parts = step_parts(module, batch)
+    ms = {name: median_cpu_ms(fn, repeats) for name, fn in parts.items()}
+    ms["optimizer"] = median_cpu_ms(_optimizer_step(module), repeats)
+    full_step_ms = ms.pop("full_step")
+    flat_images = batch["image"].flatten(0, 1)
+    flops = count_network_flops(module, flat_images)
+    if wait_steps > 0:
+        loader_dm = build_datamodule(config, **overrides)
+        wait = measure_data_wait(module, loader_dm.train_dataloader(), wait_steps)
+        ms["data_wait"] = wait["data_wait_ms"]
+    else:
+        wait = {}
+        ms["data_wait"] = 0.0
+    total = sum(ms.values())
+    share = {k: v / total for k, v in ms.items()}
+    overhead = 1.0 - share["network"] - share["optimizer"]
+    threads = torch.get_num_threads()
+    groups = int(batch["image"].shape[0])
+    step_s = total / 1e3
+    return {
+        "ms": ms,
+        "share": share,
+        "step_ms": total,
+        "full_step_ms": full_step_ms,
+        "overhead_share": overhead,
+        "network_flops": flops,
+        "network_gflops": flops * threads / (ms["network"] / 1e3) / 1e9,
+        "groups_per_step": groups,
+        "consumption_groups_per_s": groups / step_s,
+        "images": list(batch["image"].shape),
+        "cos_logits": [int(flat_images.shape[0]), module.num_vertices],
+        "threads": threads,
+        "data_wait": wait,
+        "num_workers": overrides.get("num_workers", config["data"]["init_args"]["num_workers"]),
+    }

@@ -1,0 +1,60 @@
+"""Smoke test of ``python -m benchmarks``: every benchmark at tiny sizes, so none can rot."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from benchmarks.__main__ import format_table, main, run_all
+
+
+@pytest.fixture(scope="module")
+def tiny_shards(tmp_path_factory) -> str:
+    from data_prep.synthetic import generate_dataset
+
+    out = tmp_path_factory.mktemp("shards")
+    generate_dataset(out, sequences=6, frames_per_sequence=4, image_size=64, seed=0,
+                     workers=1, progress=False, val_fraction=0.0)  # fmt: skip
+    return f"{out}/train-*.tar"
+
+
+def test_run_all_tiny(tiny_shards, tmp_path):
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        results = run_all(
+            out_dir=tmp_path,
+            gpu=False,
+            profile="tiny",
+            data_overrides={
+                "train_shards": tiny_shards,
+                "groups_per_batch": 2,
+                "views_per_group": 2,
+                "num_workers": 0,
+                "shuffle_buffer": 4,
+            },
+        )
+    finally:
+        torch.set_num_threads(threads)
+    step = results["step"]
+    assert set(step["ms"]) == {
+        "network", "alignment", "rasterize", "labels_loss", "optimizer", "data_wait"
+    }  # fmt: skip
+    assert abs(sum(step["share"].values()) - 1.0) < 1e-6
+    assert step["network_flops"] > 0
+    for name in ("overhead_share", "network_vs_matmul", "ransac_speedup", "loader_vs_consumption"):
+        assert results["ratios"][name]["value"] > 0
+    assert [r["num_vertices"] for r in results["mesh_sweep"]] == [26, 56]
+    assert (tmp_path / "mesh_sweep.png").stat().st_size > 0
+    table = format_table(results)
+    assert "| network |" in table and "RANSAC" in table
+    json.dumps(results, default=str)
+
+
+def test_cli_help(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--help"])
+    assert exit_info.value.code == 0
+    assert "--quick" in capsys.readouterr().out
