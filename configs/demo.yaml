@@ -66,12 +66,12 @@ model:
             channels: [32, 64, 96, 128]
             first_stride: 4
             convs_per_stage: 1
-        num_vertices: 602            # must equal the mesh's M (cube n_per_edge 11)
+        num_vertices: 296            # must equal the mesh's M (cube n_per_edge 8)
         decoder_channels: 64
         pool_scales: [1, 2]
         pyramid: native
         mesh_dim: 64
-        mesh_depth: 1                # its self-attention runs once per batch (image-independent)
+        mesh_depth: 0                # learned vertex queries only: fastest to learn on the CPU
         mesh_heads: 4
         mesh_ffn: 128
         dropout: 0.0
@@ -87,11 +87,11 @@ model:
         refine_steps: 3
         seed: 0
     mesh: cube
-    n_per_edge: 11                   # M = 6 n^2 - 12 n + 8 = 602
+    n_per_edge: 8                    # M = 6 n^2 - 12 n + 8 = 296 (expected-point readout)
     corr_weight: 1.0
     mask_weight: 1.0
-    lr: 2.0e-3                       # a small network from scratch (DESIGN 12)
-    min_lr: 2.0e-4
+    lr: 4.0e-3                       # a small network from scratch (DESIGN 12 used 2e-3)
+    min_lr: 4.0e-4
     lora_lr: 1.0e-5
     weight_decay: 0.05
     warmup_steps: 20
@@ -116,7 +116,7 @@ data:
     shuffle_buffer: 64
     epoch_groups: 2000               # 250 steps per epoch: validation every 250 steps
     geometric_aug_start_step: 100000 # never within the demo (paper: 7500 of ~75k)
-    photometric_aug: true
+    photometric_aug: false           # off for the short CPU schedule (paper: always on)
     pca_alignment: true
     max_eval_groups: 24
     seed: 0

@@ -1,4 +1,4 @@
-"""Every YAML under configs/ parses through the real CLI parser; diffs stack onto both bases."""
+"""Every YAML under configs/ parses through the real CLI parser; diffs stack onto every base."""
 
 from __future__ import annotations
 
@@ -13,8 +13,13 @@ import yaml
 from lightning_canon.training.cli import main
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-BASES = ["demo.yaml", "paper.yaml"]
-DIFFS = sorted(str(p.relative_to(CONFIGS)) for p in CONFIGS.rglob("*.yaml") if p.name not in BASES)
+BASES = sorted(p.name for p in CONFIGS.glob("*.yaml"))  # full configs: demo, paper, study
+SWEEPS = sorted(CONFIGS.glob("sweeps/*.yaml"))  # W&B sweep specs, not LightningCLI configs
+DIFFS = sorted(
+    str(p.relative_to(CONFIGS))
+    for p in CONFIGS.rglob("*.yaml")
+    if p.parent != CONFIGS and p.parent.name != "sweeps"
+)
 
 
 @pytest.fixture(autouse=True)
@@ -35,7 +40,17 @@ def resolved(*files: str) -> dict:
     return yaml.safe_load(out.getvalue())
 
 
+@pytest.mark.parametrize("sweep", SWEEPS, ids=lambda p: p.name)
+def test_sweep_files_name_existing_configs(sweep):
+    spec = yaml.safe_load(sweep.read_text())
+    names = [v for p in spec.get("parameters", {}).values() for v in p.get("values", [])]
+    for name in names:
+        if isinstance(name, str) and name.endswith(".yaml"):
+            assert (CONFIGS.parent / name).exists(), name
+
+
 def test_there_are_configs_to_check():
+    assert {"demo.yaml", "paper.yaml"} <= set(BASES)
     assert {"trainer/cpu.yaml", "trainer/gpu.yaml", "trainer/ddp_4gpu.yaml"} <= set(DIFFS)
     assert {f"ablations/{n}.yaml" for n in ("sphere", "no_pca", "no_alignment", "k2", "k1")} <= set(
         DIFFS
