@@ -16,6 +16,8 @@ trainer:
   gradient_clip_val: 1.0
   log_every_n_steps: 10
   enable_model_summary: true
+  plugins:
+    - class_path: lightning_canon.training.reliability.AtomicCheckpointIO  # never a truncated checkpoint
   logger:
     - class_path: lightning.pytorch.loggers.CSVLogger
       init_args:
@@ -50,6 +52,16 @@ trainer:
         filename: last
         save_top_k: 1
         enable_version_counter: false
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint    # last-steps.ckpt: a kill loses < 100 steps
+      init_args:
+        filename: last-steps
+        every_n_train_steps: 100
+        save_top_k: 1
+        enable_version_counter: false
+    - class_path: lightning_canon.training.reliability.NonFiniteGuard   # skip NaN/inf steps on all ranks
+      init_args:
+        max_consecutive: 20
+    - class_path: lightning_canon.training.reliability.DataHealthMonitor  # logs data/skipped
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args:
         logging_interval: step
