@@ -1,0 +1,956 @@
+"""The ablation study: train every row under one budget and seed, evaluate, tabulate.
+
+Usage::
+
+    python -m lightning_canon.sweep --base configs/study.yaml --grid configs/ablations/ \
+        --out results/study [--rows full,no_pca,...] [--max-steps N] [--seed S] \
+        [--dry-run] [--resume]
+
+Rows (docs/study.md):
+
+- ``full``: the base config alone;
+- one row per ``*.yaml`` diff in ``--grid`` (the paper's Table 3: ``no_pca``, ``sphere``,
+  ``no_alignment``, ``k2``, ``k1``), named after the file;
+- one row per ``*.yaml`` diff in ``--mesh-dir`` (default: the folder named after the base,
+  ``configs/study/``: ``mesh_n6``, ``mesh_n10``, ``mesh_n14``). A diff that changes nothing in
+  the base (``mesh_n10`` on ``configs/study.yaml``) is not trained again: it reuses ``full``.
+
+Each row is one subprocess::
+
+    python train.py fit --config BASE [--config OVERRIDE ...] [--config DIFF] \
+        [--seed_everything S] [--trainer.max_steps N] \
+        --trainer.default_root_dir OUT/<row> --trainer.logger '[CSVLogger in OUT/<row>/train]'
+
+whose resolved ``config.yaml`` is copied to ``OUT/<row>/config.yaml``. Its last checkpoint (a
+fixed budget; no checkpoint is picked by a validation score) is evaluated with
+:func:`lightning_canon.evaluate.evaluate` on held-out instances (``data.val_shards``, split
+``val``) and on held-out categories (``data.heldout_shards``, split ``heldout``), with the
+convention mapping fitted on training sequences (``data.mapping_shards``). The numbers are the
+headline protocol: ``mapped`` predictions, symmetry-aware error.
+
+Outputs in ``--out``: ``table.csv`` (one line per row x split), ``table.png`` (grouped bars of
+Acc@30), ``summary.md``, ``sweep.json`` (settings and timings), and per row ``config.yaml``,
+``train.log``, ``result.json``, ``train/`` (the Lightning run) and ``eval/<split>/`` (the
+evaluation's own CSV/JSON/PNG files). ``--resume`` skips rows whose ``result.json`` records a
+finished run of the same command; a failed row is reported, recorded and retried on resume,
+and the sweep goes on. Exit code: 0 when every row finished, 1 when one failed, 2 on bad
+arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import re
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "TABLE_COLUMNS",
+    "Row",
+    "main",
+    "plan_rows",
+    "row_command",
+    "run_sweep",
+    "table_lines",
+]
+
+REPO = Path(__file__).resolve().parents[1]
+TRAIN_SCRIPT = REPO / "train.py"
+FULL = "full"
+# The paper's Table 3 order; grid files not listed here follow, sorted by name.
+GRID_ORDER = ("no_pca", "sphere", "no_alignment", "k2", "k1")
+SPLITS = ("val", "heldout")
+SPLIT_SHARDS = {"val": "val_shards", "heldout": "heldout_shards"}
+SYMMETRY_CLASSES = ("0", "1", "2", "4")
+ASYMMETRIC = "1"
+HEADLINE = ("mapped", "symmetric")
+TABLE_COLUMNS = (
+    "row",
+    "split",
+    "status",
+    "acc30",
+    "acc30_asymmetric",
+    "acc30_sym0",
+    "acc30_sym2",
+    "acc30_sym4",
+    "category_mean_acc30",
+    "median_deg",
+    "acc15",
+    "pnp_failure_rate",
+    "num_images",
+    "train_wall_s",
+    "eval_wall_s",
+    "steps",
+    "same_as",
+    "diffs",
+)
+EXIT_OK, EXIT_FAILED_ROW, EXIT_BAD_INPUT = 0, 1, 2
+
+
+class SweepError(Exception):
+    """Bad arguments or inputs: reported as one line, exit code 2."""
+
+
+@dataclass(frozen=True)
+class Row:
+    """One row of the study.
+
+    Attributes:
+        name: the row's name (``full`` or the diff file's stem).
+        diffs: config files stacked after the base and overrides (empty for ``full``).
+        same_as: the row whose run this one reuses, because its diffs change nothing.
+    """
+
+    name: str
+    diffs: tuple[Path, ...] = ()
+    same_as: str | None = None
+
+
+@dataclass
+class SweepSettings:
+    """What every row shares.
+
+    Attributes:
+        base: the full base config.
+        out: output folder.
+        overrides: config files stacked after the base and before each row's diff.
+        max_steps: training budget (the base's when None).
+        seed: ``seed_everything`` (the base's when None).
+        eval_limit: evaluation groups per split (all views of each), None for all.
+        mapping_limit: training groups for the convention mapping, None for all.
+        eval_batch_size: groups per evaluation batch.
+        row_timeout: seconds before a training subprocess is stopped, None for no limit.
+        python: the interpreter that runs ``train.py``.
+        train_script: the training entry point.
+    """
+
+    base: Path
+    out: Path
+    overrides: tuple[Path, ...] = ()
+    max_steps: int | None = None
+    seed: int | None = None
+    eval_limit: int | None = 48
+    mapping_limit: int | None = 48
+    eval_batch_size: int = 8
+    row_timeout: float | None = None
+    python: str = field(default_factory=lambda: sys.executable)
+    train_script: Path = TRAIN_SCRIPT
+
+
+# ---------------------------------------------------------------------------------- planning
+def _natural_key(path: Path) -> list[Any]:
+    """``mesh_n6`` before ``mesh_n10``: digit runs compare as numbers."""
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", path.stem)]
+
+
+def _yaml_files(folder: Path) -> list[Path]:
+    if not folder.is_dir():
+        raise SweepError(f"{folder} is not a folder of config diffs")
+    return sorted(folder.glob("*.yaml"), key=_natural_key)
+
+
+def _load_yaml(path: Path) -> dict[str, Any]:
+    import yaml
+
+    try:
+        loaded = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as exn:
+        raise SweepError(f"cannot read config {path}: {' '.join(str(exn).split())}") from None
+    if loaded is None:
+        return {}
+    if not isinstance(loaded, dict):
+        raise SweepError(f"config {path} is not a mapping")
+    return loaded
+
+
+def _merge(base: dict[str, Any], diff: dict[str, Any]) -> dict[str, Any]:
+    """Nested dicts merge key by key; anything else (lists included) is replaced."""
+    merged = dict(base)
+    for key, value in diff.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = _merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def _changes_nothing(diff: dict[str, Any], base: dict[str, Any]) -> bool:
+    """True when every leaf of ``diff`` already has that value in ``base``."""
+    for key, value in diff.items():
+        if key not in base:
+            return False
+        if isinstance(value, dict) and isinstance(base[key], dict):
+            if not _changes_nothing(value, base[key]):
+                return False
+        elif value != base[key]:
+            return False
+    return True
+
+
+def plan_rows(
+    base: str | Path,
+    grid: str | Path,
+    mesh_dir: str | Path | None = None,
+    overrides: Sequence[str | Path] = (),
+    select: Sequence[str] | None = None,
+) -> list[Row]:
+    """The study's rows, in table order: ``full``, the grid's diffs, the mesh diffs.
+
+    Args:
+        base: the full base config.
+        grid: folder of ablation diffs (one row per ``*.yaml``).
+        mesh_dir: folder of mesh-size diffs; default: the folder named after the base
+            (``configs/study/`` for ``configs/study.yaml``), skipped when absent.
+        overrides: configs stacked after the base for every row (used for the no-op check).
+        select: row names to keep (all when None), in table order.
+
+    Returns:
+        The rows; a row whose diffs change nothing in base + overrides reuses ``full`` when
+        ``full`` is selected.
+
+    Raises:
+        SweepError: a missing base or grid, two rows with one name, an unknown selected row.
+    """
+    base = Path(base)
+    if not base.is_file():
+        raise SweepError(f"--base {base}: no such config file")
+    grid_files = _yaml_files(Path(grid))
+    order = {name: i for i, name in enumerate(GRID_ORDER)}
+    grid_files.sort(key=lambda p: (order.get(p.stem, len(order)), _natural_key(p)))
+    if mesh_dir is None:
+        default = base.with_suffix("")
+        mesh_files = _yaml_files(default) if default.is_dir() else []
+    else:
+        mesh_files = _yaml_files(Path(mesh_dir))
+
+    resolved_base = _load_yaml(base)
+    for path in overrides:
+        resolved_base = _merge(resolved_base, _load_yaml(Path(path)))
+    rows = [Row(FULL)]
+    for path in [*grid_files, *mesh_files]:
+        noop = _changes_nothing(_load_yaml(path), resolved_base)
+        rows.append(Row(path.stem, (path,), FULL if noop else None))
+    names = [r.name for r in rows]
+    duplicates = sorted({n for n in names if names.count(n) > 1})
+    if duplicates:
+        raise SweepError(f"two diff files give the same row name: {', '.join(duplicates)}")
+    if select is not None:
+        unknown = [s for s in select if s not in names]
+        if unknown:
+            raise SweepError(
+                f"--rows: unknown row(s) {', '.join(unknown)}; the rows are {', '.join(names)}"
+            )
+        rows = [r for r in rows if r.name in select]
+    if FULL not in {r.name for r in rows}:
+        rows = [Row(r.name, r.diffs) for r in rows]
+    return rows
+
+
+def _display(path: Path | str) -> str:
+    """A path as the user would type it: relative to the working directory when inside it."""
+    path = Path(path)
+    try:
+        return str(path.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
+def _train_dir(out: Path, row: str) -> Path:
+    return out / row / "train" / "run"
+
+
+def row_command(row: Row, settings: SweepSettings) -> list[str]:
+    """The ``python train.py fit ...`` command of one row (module docstring)."""
+    row_dir = settings.out / row.name
+    logger = [
+        {
+            "class_path": "lightning.pytorch.loggers.CSVLogger",
+            "init_args": {"save_dir": str(row_dir), "name": "train", "version": "run"},
+        }
+    ]
+    cmd = [settings.python, _display(settings.train_script), "fit"]
+    for path in (settings.base, *settings.overrides, *row.diffs):
+        cmd += ["--config", _display(path)]
+    if settings.seed is not None:
+        cmd += ["--seed_everything", str(settings.seed)]
+    if settings.max_steps is not None:
+        cmd += ["--trainer.max_steps", str(settings.max_steps)]
+    cmd += ["--trainer.default_root_dir", str(row_dir)]
+    cmd += ["--trainer.logger", json.dumps(logger, separators=(",", ":"))]
+    return cmd
+
+
+# ----------------------------------------------------------------------------------- running
+def _fmt_duration(seconds: float) -> str:
+    seconds = int(round(seconds))
+    if seconds < 60:
+        return f"{seconds}s"
+    minutes, seconds = divmod(seconds, 60)
+    if minutes < 60:
+        return f"{minutes}m{seconds:02d}s"
+    hours, minutes = divmod(minutes, 60)
+    return f"{hours}h{minutes:02d}m"
+
+
+def _say(message: str) -> None:
+    print(message, flush=True)
+
+
+def _tail(path: Path, lines: int = 15) -> str:
+    try:
+        text = path.read_text(errors="replace").splitlines()
+    except OSError:
+        return "(no log)"
+    return "\n".join("    " + line for line in text[-lines:])
+
+
+def _resolved_config(settings: SweepSettings) -> dict[str, Any]:
+    """The base (with overrides) as the CLI resolves it (``--print_config``)."""
+    import yaml
+
+    cmd = [settings.python, str(settings.train_script), "fit"]
+    for path in (settings.base, *settings.overrides):
+        cmd += ["--config", str(path)]
+    proc = subprocess.run([*cmd, "--print_config"], capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise SweepError(
+            f"the base config does not parse ({shlex.join(cmd)} --print_config):\n"
+            + proc.stderr[-2000:]
+        )
+    return yaml.safe_load(proc.stdout)
+
+
+def _prepare_data(settings: SweepSettings) -> float:
+    """Generate the synthetic data once, before the rows, so no row's time includes it.
+
+    Returns:
+        Seconds spent.
+    """
+    import importlib
+
+    start = time.perf_counter()
+    data = _resolved_config(settings).get("data") or {}
+    class_path, init_args = data.get("class_path"), data.get("init_args") or {}
+    if class_path and init_args.get("synthetic"):
+        module_name, _, class_name = class_path.rpartition(".")
+        datamodule = getattr(importlib.import_module(module_name), class_name)(**init_args)
+        datamodule.prepare_data()
+    return time.perf_counter() - start
+
+
+def _train(row: Row, settings: SweepSettings, cmd: list[str]) -> tuple[int | str, float]:
+    """Run the row's training subprocess, logging to ``OUT/<row>/train.log``.
+
+    Returns:
+        The exit code (or ``"timeout"``) and the wall time in seconds.
+    """
+    row_dir = settings.out / row.name
+    # A retried row starts clean: no stale metrics or checkpoint from an earlier attempt.
+    shutil.rmtree(row_dir / "train", ignore_errors=True)
+    row_dir.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    start = time.perf_counter()
+    with open(row_dir / "train.log", "w") as log:
+        log.write(f"$ {shlex.join(cmd)}\n")
+        log.flush()
+        proc = subprocess.Popen(
+            cmd, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True
+        )
+        try:
+            code: int | str = proc.wait(timeout=settings.row_timeout)
+        except subprocess.TimeoutExpired:
+            # The run's own process group (its dataloader workers too), started above.
+            os.killpg(proc.pid, signal.SIGTERM)
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+            code = "timeout"
+        except BaseException:
+            os.killpg(proc.pid, signal.SIGTERM)
+            proc.wait()
+            raise
+    return code, time.perf_counter() - start
+
+
+def _split_metrics(report: dict[str, Any]) -> dict[str, Any]:
+    """The headline numbers of one evaluation report (mapped, symmetric)."""
+    res = report["results"][HEADLINE[0]][HEADLINE[1]]
+    per_sym = res["per_symmetry_class"]
+
+    def acc30(cls: str) -> float | None:
+        return per_sym[cls]["acc30"] if cls in per_sym else None
+
+    return {
+        "acc30": res["overall"]["acc30"],
+        "acc30_asymmetric": acc30(ASYMMETRIC),
+        **{f"acc30_sym{c}": acc30(c) for c in SYMMETRY_CLASSES if c != ASYMMETRIC},
+        "category_mean_acc30": res["category_mean"]["acc30"],
+        "median_deg": res["overall"]["median_deg"],
+        "acc15": res["overall"]["acc15"],
+        "pnp_failure_rate": report["pnp_failure_rate"],
+        "num_images": report["num_images"],
+        "per_symmetry_class": per_sym,
+        "per_category": {
+            c: {**v, **report["per_category"].get(c, {})} for c, v in res["per_category"].items()
+        },
+        "mapping_status": report["mapping"]["status"],
+        "warnings": report["warnings"],
+        "global_step": report["global_step"],
+    }
+
+
+def _evaluate(row: Row, settings: SweepSettings, config: dict[str, Any]) -> dict[str, Any]:
+    """Evaluate the row's last checkpoint on every split (module docstring)."""
+    from lightning_canon.evaluate import evaluate
+    from lightning_canon.predict import load_checkpoint
+
+    data = (config.get("data") or {}).get("init_args") or {}
+    mapping = data.get("mapping_shards") or data.get("train_shards")
+    if not mapping:
+        raise SweepError("the run's config names no data.mapping_shards or data.train_shards")
+    ckpt_path = _train_dir(settings.out, row.name) / "checkpoints" / "last.ckpt"
+    checkpoint = load_checkpoint(ckpt_path)
+    splits: dict[str, Any] = {}
+    for split in SPLITS:
+        shards = data.get(SPLIT_SHARDS[split])
+        if not shards:
+            raise SweepError(f"the run's config names no data.{SPLIT_SHARDS[split]}")
+        report = evaluate(
+            checkpoint,
+            shards,
+            mapping_from=mapping,
+            out=settings.out / row.name / "eval" / split,
+            limit=settings.eval_limit,
+            mapping_limit=settings.mapping_limit,
+            batch_size=settings.eval_batch_size,
+            progress=False,
+        )
+        splits[split] = _split_metrics(report)
+    return splits
+
+
+def _result_path(out: Path, row: str) -> Path:
+    return out / row / "result.json"
+
+
+def _read_result(out: Path, row: str) -> dict[str, Any] | None:
+    try:
+        return json.loads(_result_path(out, row).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _write_json(path: Path, value: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(value, indent=2, default=str) + "\n")
+    tmp.replace(path)  # a result.json is either complete or absent
+
+
+def _same_run(recorded: list[str], cmd: list[str]) -> bool:
+    """The same command, the interpreter aside (a moved virtual environment is the same run)."""
+    return list(recorded[1:]) == list(cmd[1:])
+
+
+def _run_row(row: Row, settings: SweepSettings, cmd: list[str]) -> dict[str, Any]:
+    """Train and evaluate one row; failures are caught and recorded, never raised."""
+    row_dir = settings.out / row.name
+    result: dict[str, Any] = {
+        "row": row.name,
+        "status": "failed",
+        "error": None,
+        "command": cmd,
+        "diffs": [_display(p) for p in row.diffs],
+        "max_steps": settings.max_steps,
+        "seed": settings.seed,
+        "train_wall_s": None,
+        "eval_wall_s": None,
+        "steps": None,
+        "splits": {},
+    }
+    code, result["train_wall_s"] = _train(row, settings, cmd)
+    log = row_dir / "train.log"
+    if code != 0:
+        what = "ran past --row-timeout" if code == "timeout" else f"exited with code {code}"
+        result["error"] = f"training {what}; see {_display(log)}"
+        result["log_tail"] = _tail(log)
+        return result
+    saved = _train_dir(settings.out, row.name) / "config.yaml"
+    if not saved.is_file():
+        result["error"] = f"training wrote no config.yaml in {_display(saved.parent)}"
+        return result
+    shutil.copyfile(saved, row_dir / "config.yaml")
+    start = time.perf_counter()
+    try:
+        import warnings
+
+        import yaml
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            result["splits"] = _evaluate(row, settings, yaml.safe_load(saved.read_text()))
+    except Exception as exn:  # a failed row is recorded and the sweep goes on
+        result["error"] = f"evaluation failed: {type(exn).__name__}: {' '.join(str(exn).split())}"
+        return result
+    finally:
+        result["eval_wall_s"] = time.perf_counter() - start
+    result["steps"] = result["splits"]["val"]["global_step"]
+    result["status"] = "ok"
+    return result
+
+
+def _alias(row: Row, target: dict[str, Any], cmd: list[str], out: Path) -> dict[str, Any]:
+    """The result of a row whose diffs change nothing: the target's numbers, marked as such."""
+    result = dict(target)
+    result.update(
+        row=row.name, same_as=row.same_as, command=cmd, diffs=[_display(p) for p in row.diffs]
+    )
+    if (out / target["row"] / "config.yaml").is_file():
+        (out / row.name).mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(out / target["row"] / "config.yaml", out / row.name / "config.yaml")
+    return result
+
+
+def _headline(result: dict[str, Any]) -> str:
+    parts = []
+    for split in SPLITS:
+        m = result.get("splits", {}).get(split)
+        if m:
+            parts.append(f"{split} Acc@30 {_pct(m['acc30'])} (asym {_pct(m['acc30_asymmetric'])})")
+    return ", ".join(parts)
+
+
+def run_sweep(rows: Sequence[Row], settings: SweepSettings, resume: bool = False) -> list[dict]:
+    """Run, evaluate and tabulate ``rows``; writes every output file (module docstring).
+
+    Args:
+        rows: from :func:`plan_rows`.
+        settings: shared settings.
+        resume: skip rows with a finished ``result.json`` of the same command.
+
+    Returns:
+        One result per row, in order (also ``OUT/<row>/result.json``).
+    """
+    out = settings.out
+    out.mkdir(parents=True, exist_ok=True)
+    sweep_start = time.perf_counter()
+    commands = {row.name: row_command(row, settings) for row in rows}
+    done: dict[str, dict[str, Any]] = {}
+    if resume:
+        for row in rows:
+            prior = _read_result(out, row.name)
+            if (
+                prior
+                and prior.get("status") == "ok"
+                and _same_run(prior["command"], commands[row.name])
+            ):
+                done[row.name] = prior
+    to_train = [r for r in rows if r.name not in done and r.same_as is None]
+    data_prep_s = 0.0
+    if to_train:
+        _say(f"sweep: preparing data for {len(to_train)} run(s) ...")
+        data_prep_s = _prepare_data(settings)
+        _say(f"sweep: data ready in {_fmt_duration(data_prep_s)}")
+
+    results: list[dict[str, Any]] = []
+    durations: list[float] = []
+    left = len(to_train)
+    for i, row in enumerate(rows, start=1):
+        prefix = f"[{i}/{len(rows)}] {row.name}"
+        if row.name in done:
+            result = done[row.name]
+            _say(f"{prefix}: skipped (--resume: finished earlier) | {_headline(result)}")
+        elif row.same_as is not None:
+            target = next((r for r in results if r["row"] == row.same_as), None)
+            if target is None or target["status"] != "ok":
+                result = {
+                    "row": row.name,
+                    "status": "failed",
+                    "same_as": row.same_as,
+                    "error": f"its diff changes nothing and row {row.same_as!r} has no result",
+                    "command": commands[row.name],
+                    "splits": {},
+                }
+                _say(f"{prefix}: FAILED: {result['error']}")
+            else:
+                result = _alias(row, target, commands[row.name], out)
+                _say(f"{prefix}: same run as {row.same_as} (its diff changes nothing in the base)")
+            _write_json(_result_path(out, row.name), result)
+        else:
+            _say(f"{prefix}: training ... ({_display(out / row.name / 'train.log')})")
+            result = _run_row(row, settings, commands[row.name])
+            _write_json(_result_path(out, row.name), result)
+            took = (result["train_wall_s"] or 0.0) + (result["eval_wall_s"] or 0.0)
+            durations.append(took)
+            left -= 1
+            eta = (
+                f"ETA {_fmt_duration(left * sum(durations) / len(durations))} ({left} run(s) left)"
+                if left
+                else "last run"
+            )
+            if result["status"] == "ok":
+                _say(
+                    f"{prefix}: done in {_fmt_duration(took)} (train "
+                    f"{_fmt_duration(result['train_wall_s'])}, {result['steps']} steps; eval "
+                    f"{_fmt_duration(result['eval_wall_s'])}) | {_headline(result)} | {eta}"
+                )
+            else:
+                _say(f"{prefix}: FAILED after {_fmt_duration(took)}: {result['error']} | {eta}")
+                if result.get("log_tail"):
+                    _say(result["log_tail"])
+        results.append(result)
+        # Tables after every row: an interrupted sweep still leaves what it measured.
+        write_outputs(results, settings, time.perf_counter() - sweep_start, data_prep_s)
+    total = time.perf_counter() - sweep_start
+    failed = [r["row"] for r in results if r["status"] != "ok"]
+    _say(
+        f"sweep: {len(results) - len(failed)}/{len(results)} rows finished in "
+        f"{_fmt_duration(total)}"
+        + (f"; FAILED: {', '.join(failed)}" if failed else "")
+        + f"; wrote {_display(out / 'table.csv')}, {_display(out / 'table.png')}, "
+        f"{_display(out / 'summary.md')}"
+    )
+    return results
+
+
+# ------------------------------------------------------------------------------------ output
+def table_lines(results: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """``table.csv``'s lines: one per row x split (a failed row: one line per split, no numbers).
+
+    Args:
+        results: from :func:`run_sweep`.
+
+    Returns:
+        Dicts keyed by :data:`TABLE_COLUMNS`.
+    """
+    lines = []
+    for result in results:
+        for split in SPLITS:
+            metrics = result.get("splits", {}).get(split, {})
+            line = {c: metrics.get(c) for c in TABLE_COLUMNS}
+            line.update(
+                row=result["row"],
+                split=split,
+                status="ok" if result["status"] == "ok" else f"failed: {result.get('error')}",
+                train_wall_s=result.get("train_wall_s"),
+                eval_wall_s=result.get("eval_wall_s"),
+                steps=result.get("steps"),
+                same_as=result.get("same_as") or "",
+                diffs=" ".join(result.get("diffs", [])),
+            )
+            lines.append(line)
+    return lines
+
+
+def _cell(value: Any) -> Any:
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return "" if not math.isfinite(value) else f"{value:.4g}"
+    return value
+
+
+def _pct(value: float | None) -> str:
+    return "-" if value is None or not math.isfinite(value) else f"{100 * value:.1f}%"
+
+
+def _write_table(path: Path, lines: Sequence[dict[str, Any]]) -> None:
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(TABLE_COLUMNS)
+        writer.writerows([[_cell(line[c]) for c in TABLE_COLUMNS] for line in lines])
+
+
+def _plot(path: Path, results: Sequence[dict[str, Any]]) -> None:
+    # A bare Figure on the Agg canvas: no pyplot, no global backend switch.
+    import numpy as np
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    names = [r["row"] for r in results]
+    x = np.arange(len(names))
+    fig = Figure(figsize=(max(6.0, 1.1 * len(names) + 2), 4.0), dpi=110)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    bars = [
+        ("val", "acc30", "held-out instances (val)", "tab:blue", None),
+        ("val", "acc30_asymmetric", "val, asymmetric only", "tab:blue", "//"),
+        ("heldout", "acc30", "held-out categories", "tab:orange", None),
+        ("heldout", "acc30_asymmetric", "held-out cat., asymmetric only", "tab:orange", "//"),
+    ]
+    width = 0.8 / len(bars)
+    for j, (split, key, label, color, hatch) in enumerate(bars):
+        values = [(r.get("splits", {}).get(split, {}).get(key)) for r in results]
+        heights = [v if v is not None and math.isfinite(v) else 0.0 for v in values]
+        ax.bar(
+            x + (j - (len(bars) - 1) / 2) * width,
+            heights,
+            width,
+            label=label,
+            color=color,
+            alpha=1.0 if hatch else 0.45,
+            hatch=hatch,
+            edgecolor="black" if hatch else color,
+            linewidth=1.2 if hatch else 0.0,
+        )
+    for i, r in enumerate(results):
+        if r["status"] != "ok":
+            ax.text(i, 0.02, "failed", ha="center", va="bottom", rotation=90, color="red")
+    ax.set_xticks(x, names, rotation=30, ha="right", fontsize=8)
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("Acc@30 (symmetry-aware, mapped)")
+    ax.set_title("Ablation study: single-image pose on the synthetic world", fontsize=10)
+    ax.legend(fontsize=7, loc="upper right")
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+
+
+def _checks(results: Sequence[dict[str, Any]]) -> list[str]:
+    """Issue 6's acceptance lines, computed from the table (val split), where rows exist."""
+
+    def val(row: str, key: str) -> float | None:
+        r = next((x for x in results if x["row"] == row and x["status"] == "ok"), None)
+        v = r["splits"]["val"].get(key) if r else None
+        return v if v is not None and math.isfinite(v) else None
+
+    lines = []
+    full, full_asym = val(FULL, "acc30"), val(FULL, "acc30_asymmetric")
+    if full is not None:
+        verdict = "met" if full >= 0.70 else "NOT met"
+        lines.append(f"- full Acc@30 >= 70%: {_pct(full)} ({verdict})")
+    no_align = val("no_alignment", "acc30_asymmetric")
+    if full_asym is not None and no_align is not None:
+        gap = 100 * (full_asym - no_align)
+        verdict = "met" if gap >= 15 else "NOT met"
+        lines.append(
+            f"- no_alignment >= 15 points below full on asymmetric categories: {gap:.1f} points "
+            f"({verdict})"
+        )
+    k1 = val("k1", "acc30")
+    if full is not None and k1 is not None:
+        gap = 100 * (full - k1)
+        verdict = "met" if gap >= 20 else "NOT met"
+        lines.append(f"- k1 >= 20 points below full (K=4): {gap:.1f} points ({verdict})")
+    return lines
+
+
+def _base_value(settings: SweepSettings, *keys: str) -> Any:
+    """A value of the stacked base and overrides, as written (no interpolation), or None."""
+    merged: Any = _load_yaml(settings.base)
+    for path in settings.overrides:
+        merged = _merge(merged, _load_yaml(path))
+    for key in keys:
+        if not isinstance(merged, dict) or key not in merged:
+            return None
+        merged = merged[key]
+    return merged
+
+
+def _summary_md(
+    results: Sequence[dict[str, Any]], settings: SweepSettings, total_s: float, data_prep_s: float
+) -> str:
+    steps = {r.get("steps") for r in results if r.get("steps") is not None}
+    budget = settings.max_steps or _base_value(settings, "trainer", "max_steps")
+    seed = settings.seed if settings.seed is not None else _base_value(settings, "seed_everything")
+    head = [
+        "# Ablation study",
+        "",
+        f"Base `{_display(settings.base)}`"
+        + "".join(f" + `{_display(p)}`" for p in settings.overrides)
+        + f"; budget max_steps = {budget}"
+        + f" (steps run: {', '.join(str(s) for s in sorted(steps)) or '-'}); seed = "
+        + f"{seed}.",
+        f"Evaluation: last checkpoint, up to {settings.eval_limit or 'all'} groups per split "
+        f"(all views), convention mapping fitted on up to {settings.mapping_limit or 'all'} "
+        "training groups; symmetry-aware error of the mapped predictions.",
+        f"Wall time: {_fmt_duration(total_s)} in all, data preparation "
+        f"{_fmt_duration(data_prep_s)}.",
+        "",
+        "| row | val Acc@30 | val asym. | val median | val Acc@15 | val PnP fail | "
+        "held-out cat. Acc@30 | held-out median | train time | steps |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    body = []
+    for r in results:
+        if r["status"] != "ok":
+            body.append(f"| {r['row']} | failed: {r.get('error')} |  |  |  |  |  |  |  |  |")
+            continue
+        v, h = r["splits"]["val"], r["splits"]["heldout"]
+
+        def deg(value: float | None) -> str:
+            return "-" if value is None else f"{value:.1f} deg"
+
+        name = r["row"] + (f" (= {r['same_as']})" if r.get("same_as") else "")
+        body.append(
+            f"| {name} | {_pct(v['acc30'])} | {_pct(v['acc30_asymmetric'])} | "
+            f"{deg(v['median_deg'])} | {_pct(v['acc15'])} | {_pct(v['pnp_failure_rate'])} | "
+            f"{_pct(h['acc30'])} | {deg(h['median_deg'])} | "
+            f"{_fmt_duration(r['train_wall_s'] or 0)} | {r.get('steps')} |"
+        )
+    checks = _checks(results)
+    tail = ["", "![Acc@30 per row](table.png)", ""]
+    if checks:
+        tail += ["Issue 6's acceptance lines, from this table (val split):", "", *checks, ""]
+    return "\n".join(head + body + tail)
+
+
+def write_outputs(
+    results: Sequence[dict[str, Any]], settings: SweepSettings, total_s: float, data_prep_s: float
+) -> None:
+    """Write ``table.csv``, ``table.png``, ``summary.md`` and ``sweep.json`` into ``OUT``."""
+    out = settings.out
+    _write_table(out / "table.csv", table_lines(results))
+    _plot(out / "table.png", results)
+    (out / "summary.md").write_text(_summary_md(results, settings, total_s, data_prep_s))
+    _write_json(
+        out / "sweep.json",
+        {
+            "base": _display(settings.base),
+            "overrides": [_display(p) for p in settings.overrides],
+            "max_steps": settings.max_steps,
+            "seed": settings.seed,
+            "eval_limit": settings.eval_limit,
+            "mapping_limit": settings.mapping_limit,
+            "total_wall_s": total_s,
+            "data_prep_s": data_prep_s,
+            "rows": [
+                {k: r.get(k) for k in ("row", "status", "error", "same_as", "command")}
+                for r in results
+            ],
+        },
+    )
+
+
+# --------------------------------------------------------------------------------------- CLI
+class _Parser(argparse.ArgumentParser):
+    """argparse whose usage errors are one line on stderr and exit code 2."""
+
+    def error(self, message: str):  # noqa: D102 - argparse API
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="python -m lightning_canon.sweep",
+        description=(
+            "Train every ablation row under one budget and seed, evaluate each on held-out "
+            "instances and held-out categories, and write table.csv, table.png, summary.md."
+        ),
+        epilog="Exit codes: 0 every row finished, 1 a row failed, 2 bad arguments.",
+    )
+    parser.add_argument("--base", required=True, type=Path, help="full base config")
+    parser.add_argument("--grid", required=True, type=Path, help="folder of ablation diffs")
+    parser.add_argument("--out", required=True, type=Path, help="output folder")
+    parser.add_argument(
+        "--mesh-dir",
+        type=Path,
+        default=None,
+        help="folder of mesh-size diffs (default: the folder named after --base, if any)",
+    )
+    parser.add_argument("--rows", default=None, help="comma list of rows to run (default: all)")
+    parser.add_argument("--max-steps", type=_positive, default=None, help="training budget")
+    parser.add_argument("--seed", type=int, default=None, help="seed_everything for every row")
+    parser.add_argument(
+        "--override",
+        action="append",
+        type=Path,
+        default=[],
+        help="config stacked after --base and before each row's diff (repeatable)",
+    )
+    parser.add_argument(
+        "--eval-limit", type=_positive, default=48, help="evaluation groups per split (48)"
+    )
+    parser.add_argument(
+        "--mapping-limit",
+        type=_positive,
+        default=48,
+        help="training groups for the convention mapping (48)",
+    )
+    parser.add_argument(
+        "--row-timeout", type=float, default=None, help="stop a row's training after N seconds"
+    )
+    parser.add_argument("--dry-run", action="store_true", help="list rows and commands only")
+    parser.add_argument(
+        "--resume", action="store_true", help="skip rows already finished with the same command"
+    )
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit code (module docstring)."""
+    try:
+        args = _parser().parse_args(argv)
+    except SystemExit as exit_:
+        return int(exit_.code or 0)
+    select = [s.strip() for s in args.rows.split(",") if s.strip()] if args.rows else None
+    try:
+        for path in args.override:
+            if not path.is_file():
+                raise SweepError(f"--override {path}: no such config file")
+        rows = plan_rows(args.base, args.grid, args.mesh_dir, args.override, select)
+    except SweepError as exn:
+        print(f"error: {exn}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    settings = SweepSettings(
+        base=args.base,
+        out=args.out,
+        overrides=tuple(args.override),
+        max_steps=args.max_steps,
+        seed=args.seed,
+        eval_limit=args.eval_limit,
+        mapping_limit=args.mapping_limit,
+        row_timeout=args.row_timeout,
+    )
+    if args.dry_run:
+        _say(f"{len(rows)} rows, {sum(r.same_as is None for r in rows)} training run(s):")
+        for i, row in enumerate(rows, start=1):
+            if row.same_as is not None:
+                _say(
+                    f"[{i}/{len(rows)}] {row.name}: reuses {row.same_as} (its diff changes nothing)"
+                )
+            else:
+                _say(f"[{i}/{len(rows)}] {row.name}: {shlex.join(row_command(row, settings))}")
+        _say(
+            f"then each run's last checkpoint is evaluated on {', '.join(SPLITS)} (up to "
+            f"{settings.eval_limit} groups) with the mapping from up to {settings.mapping_limit} "
+            f"training groups; outputs in {_display(settings.out)}"
+        )
+        return EXIT_OK
+    try:
+        results = run_sweep(rows, settings, resume=args.resume)
+    except SweepError as exn:
+        print(f"error: {exn}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("error: interrupted; rerun with --resume to continue", file=sys.stderr)
+        return 130
+    return EXIT_OK if all(r["status"] == "ok" for r in results) else EXIT_FAILED_ROW
+
+
+if __name__ == "__main__":
+    # As train.py: OpenMP threads that spin while waiting stall on shared cores; set before
+    # torch loads (the evaluation runs in this process). An explicit setting wins.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    sys.exit(main())
