@@ -77,9 +77,12 @@ def ensure_data(config: dict[str, Any]) -> None:
 
 
 def build_datamodule(config: dict[str, Any], **overrides: Any):
-    """The config's DataModule (no synthetic generation), ``data.init_args`` overridden."""
+    """The config's DataModule for the training stream only (no synthetic generation, no
+    evaluation shards), ``data.init_args`` overridden."""
     data = dict(config["data"])
     args = {k: v for k, v in data["init_args"].items() if k != "synthetic"}
+    # Only the training stream is timed: evaluation shards need not exist.
+    args.update(val_shards=None, mapping_shards=None, heldout_shards=None)
     args.update(overrides)
     dm = instantiate({"class_path": data["class_path"], "init_args": args})
     dm.setup("fit")
