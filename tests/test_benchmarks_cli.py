@@ -58,3 +58,10 @@ def test_cli_help(capsys):
         main(["--help"])
     assert exit_info.value.code == 0
     assert "--quick" in capsys.readouterr().out
+
+
+def test_paper_step_runs_tiny():
+    from benchmarks.bench_paper_step import bench_paper_step
+
+    r = bench_paper_step(vit="s", groups=1, views=2, image_size=64, n_per_edge=4, threads=1)
+    assert r["images"] == 2 and r["wall_s"] > 0 and r["paper_batch_wall_s"] > r["wall_s"]
