@@ -55,7 +55,6 @@ import json
 import math
 import sys
 import tarfile
-import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -64,11 +63,11 @@ import numpy as np
 
 from lightning_canon.predict import (
     EXIT_BAD_INPUT,
-    EXIT_ERROR,
     EXIT_OK,
     InputError,
     LoadedCheckpoint,
     load_checkpoint,
+    run_guarded,
 )
 
 __all__ = [
@@ -796,46 +795,29 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = _parser().parse_args(argv)
     except SystemExit as exit_:  # --help, or a usage error already printed as one line
         return int(exit_.code or 0)
-    try:
-        with warnings.catch_warnings():
-            if not debug:
-                warnings.simplefilter("ignore")
-            report = evaluate(
-                args.ckpt,
-                args.data,
-                mapping_from=args.mapping_from,
-                out=args.out,
-                benchmark=args.benchmark,
-                readout=args.readout,
-                limit=args.limit,
-                mapping_limit=args.mapping_limit,
-                batch_size=args.batch_size,
-                split=args.split,
-                crop_size=args.crop_size,
-                num_workers=args.num_workers,
-                device=args.device,
-                trust_checkpoint=args.trust_checkpoint,
-                progress=not args.no_progress,
-            )
+
+    def body() -> int:
+        report = evaluate(
+            args.ckpt,
+            args.data,
+            mapping_from=args.mapping_from,
+            out=args.out,
+            benchmark=args.benchmark,
+            readout=args.readout,
+            limit=args.limit,
+            mapping_limit=args.mapping_limit,
+            batch_size=args.batch_size,
+            split=args.split,
+            crop_size=args.crop_size,
+            num_workers=args.num_workers,
+            device=args.device,
+            trust_checkpoint=args.trust_checkpoint,
+            progress=not args.no_progress,
+        )
         _print_summary(report)
         return EXIT_OK
-    except InputError as exn:
-        if debug:
-            raise
-        print(f"error: {' '.join(str(exn).split())}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
-        print("error: interrupted", file=sys.stderr)
-        return 130
-    except Exception as exn:
-        if debug:
-            raise
-        text = " ".join(str(exn).split())[:400]
-        print(
-            f"error: {type(exn).__name__}: {text} (re-run with --debug for the traceback)",
-            file=sys.stderr,
-        )
-        return EXIT_ERROR
+
+    return run_guarded(body, debug)
 
 
 if __name__ == "__main__":

@@ -53,7 +53,7 @@ import pickle
 import sys
 import warnings
 import zipfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -808,6 +808,36 @@ def _one_line(exn: BaseException) -> str:
     return text if len(text) <= 400 else text[:397] + "..."
 
 
+def run_guarded(body: Callable[[], int], debug: bool) -> int:
+    """Run a CLI body and turn failures into one stderr line and an exit code.
+
+    ``InputError`` -> ``EXIT_BAD_INPUT``; Ctrl-C -> 130; anything else -> ``EXIT_ERROR`` with
+    the exception's type. Warnings are silenced and tracebacks shown only with ``debug``.
+    """
+    try:
+        with warnings.catch_warnings():
+            if not debug:
+                warnings.simplefilter("ignore")
+            return body()
+    except InputError as exn:
+        if debug:
+            raise
+        print(f"error: {_one_line(exn)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exn:
+        if debug:
+            raise
+        print(
+            f"error: {type(exn).__name__}: {_one_line(exn)} (re-run with --debug for the "
+            "traceback)",
+            file=sys.stderr,
+        )
+        return EXIT_ERROR
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse whose usage errors are one line on stderr and exit code 2."""
 
@@ -1002,28 +1032,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = _parser().parse_args(argv)
     except SystemExit as exit_:  # --help, or a usage error already printed as one line
         return int(exit_.code or 0)
-    try:
-        with warnings.catch_warnings():
-            if not debug:
-                warnings.simplefilter("ignore")
-            return run_cli(args)
-    except InputError as exn:
-        if debug:
-            raise
-        print(f"error: {_one_line(exn)}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
-        print("error: interrupted", file=sys.stderr)
-        return 130
-    except Exception as exn:
-        if debug:
-            raise
-        print(
-            f"error: {type(exn).__name__}: {_one_line(exn)} (re-run with --debug for the "
-            "traceback)",
-            file=sys.stderr,
-        )
-        return EXIT_ERROR
+    return run_guarded(lambda: run_cli(args), debug)
 
 
 if __name__ == "__main__":
