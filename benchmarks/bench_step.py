@@ -11,7 +11,7 @@ thread by default, so that CPU time equals the single-core time however loaded t
 - ``rasterize``: the two renders of the step (SfM cameras, aligned cameras);
 - ``labels_loss``: ``nearest_vertex`` labels, correspondence CE and mask loss, forward and
   backward down to the network outputs;
-- ``optimizer``: gradient clipping and one AdamW step;
+- ``optimizer``: gradient clipping and one step of the module's AdamW (``make_optimizer``);
 - ``data_wait``: wall time the step blocks in ``next(loader)`` while a real loop of full steps
   runs with the demo's loader workers.
 
@@ -245,7 +245,9 @@ def _optimizer_step(module) -> Callable[[], None]:
     params = [p for p in module.net.parameters() if p.requires_grad]
     for p in params:
         p.grad = torch.zeros_like(p)
-    optimizer = torch.optim.AdamW(params, lr=1e-12, weight_decay=0.0)
+    optimizer = module.make_optimizer()  # the training optimiser (groups, fused or not)
+    for group in optimizer.param_groups:
+        group["lr"] = 1e-12
 
     def run() -> None:
         torch.nn.utils.clip_grad_norm_(params, 1.0)

@@ -78,12 +78,14 @@ model:
             channels: [32, 64, 96, 128]
             first_stride: 4
             convs_per_stage: 1
-        num_vertices: 296            # must equal the mesh's M (cube n_per_edge 8)
+            norm: batch              # BatchNorm: a small CNN from scratch learns far faster
+        norm: batch                  # (the paper's ViT neck uses GroupNorm, the default)
+        num_vertices: 152            # must equal the mesh's M (cube n_per_edge 6)
         decoder_channels: 64
         pool_scales: [1, 2]
         pyramid: native
         mesh_dim: 64
-        mesh_depth: 0                # learned vertex queries only: fastest to learn on the CPU
+        mesh_depth: 0                # vertex features = norm(query + MLP(xyz)): fastest on the CPU
         mesh_heads: 4
         mesh_ffn: 128
         dropout: 0.0
@@ -99,13 +101,14 @@ model:
         refine_steps: 3
         seed: 0
     mesh: cube
-    n_per_edge: 8                    # M = 6 n^2 - 12 n + 8 = 296 (expected-point readout)
+    n_per_edge: 6                    # M = 6 n^2 - 12 n + 8 = 152 (expected-point readout)
     corr_weight: 1.0
     mask_weight: 1.0
     lr: 4.0e-3                       # a small network from scratch (DESIGN 12 used 2e-3)
     min_lr: 4.0e-4
     lora_lr: 1.0e-5
     weight_decay: 0.05
+    fused_optimizer: true            # fp32 on the CPU: the fused AdamW kernel, half the time
     warmup_steps: 20
     tau: 0.2
     readout: expected                # expected point sum_m p_m V_m (DESIGN 12)
@@ -130,14 +133,14 @@ data:
     geometric_aug_start_step: 100000 # never within the demo (paper: 7500 of ~75k)
     photometric_aug: false           # off for the short CPU schedule (paper: always on)
     pca_alignment: true
-    max_eval_groups: 24
+    max_eval_groups: 48              # per evaluation loader: 48 sequences x 8 views
     seed: 0
     synthetic:
       out_dir: data/synthetic_demo
-      sequences: 400
-      frames_per_sequence: 12
+      sequences: 1600                # more instances, fewer frames: less overfitting per step
+      frames_per_sequence: 8
       image_size: 96
       seed: 0
-      val_fraction: 0.15
+      val_fraction: 0.1
       workers: 2
       progress: false

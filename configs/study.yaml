@@ -3,15 +3,13 @@
 # one small diff from configs/ablations/ or configs/study/, run and evaluated by
 #   python -m lightning_canon.sweep --base configs/study.yaml --grid configs/ablations/ --out results/study
 #
-# Budget: 8 distinct trainings (full, 5 ablations, mesh n=6 and n=14; mesh n=10 is this base)
-# must fit in 90 minutes on 2 shared CPU cores, i.e. about 10 minutes per row including
-# evaluation. PER-ROW BUDGET: max_steps 1000 (a fixed step count, not a wall-clock limit:
-# rows with fewer views per step, K=2 and K=1, finish sooner), then the last checkpoint is
-# evaluated; no checkpoint is picked by a validation score, which would tune on the split the
-# study reports. Generates data/synthetic_study/ once (about 30 s).
-# Estimate from 100-step rows measured on the 2 shared cores (load 2-4, 2026-12-13): K=4, M=488
-# about 0.46 s/step (1000 steps + 2 frame checks + start-up: ~8 min), K=1 0.21 s/step, M=1016
-# 0.61 s/step; the sweep's evaluation ~20-35 s per row. Whole sweep: ~65 min (an estimate).
+# Budget: 8 distinct trainings (full, 5 ablations, mesh n=10 and n=14; mesh n=6 is this base)
+# must fit in 90 minutes on 2 shared CPU cores. PER-ROW BUDGET: max_steps 1000 (a fixed step
+# count, not a wall-clock limit: rows with fewer views per step, K=2 and K=1, finish sooner),
+# then the last checkpoint is evaluated; no checkpoint is picked by a validation score, which
+# would tune on the split the study reports. The network, mesh and world are those of
+# configs/demo.yaml (BatchNorm CNN, M=152, 1600 sequences x 8 views); generates
+# data/synthetic_study/ once (about a minute). Measured durations: docs/study.md.
 seed_everything: 0
 
 trainer:
@@ -57,12 +55,14 @@ model:
             channels: [32, 64, 96, 128]
             first_stride: 4
             convs_per_stage: 1
-        num_vertices: 488            # must equal the mesh's M (cube n_per_edge 10)
+            norm: batch
+        norm: batch
+        num_vertices: 152            # must equal the mesh's M (cube n_per_edge 6)
         decoder_channels: 64
         pool_scales: [1, 2]
         pyramid: native
         mesh_dim: 64
-        mesh_depth: 0                # learned vertex queries only: fastest to learn on the CPU
+        mesh_depth: 0                # vertex features = norm(query + MLP(xyz)): fastest on the CPU
         mesh_heads: 4
         mesh_ffn: 128
         dropout: 0.0
@@ -78,13 +78,14 @@ model:
         refine_steps: 3
         seed: 0
     mesh: cube
-    n_per_edge: 10                   # M = 6 n^2 - 12 n + 8 = 488; the mesh sweep varies it
+    n_per_edge: 6                    # M = 6 n^2 - 12 n + 8 = 152; the mesh sweep varies it
     corr_weight: 1.0
     mask_weight: 1.0
-    lr: 2.0e-3                       # a small network from scratch (DESIGN 12)
-    min_lr: 2.0e-4
+    lr: 4.0e-3                       # as configs/demo.yaml
+    min_lr: 4.0e-4
     lora_lr: 1.0e-5
     weight_decay: 0.05
+    fused_optimizer: true            # fp32 on the CPU: the fused AdamW kernel, half the time
     warmup_steps: 20
     tau: 0.2
     readout: expected                # expected point sum_m p_m V_m (DESIGN 12)
@@ -109,14 +110,14 @@ data:
     geometric_aug_start_step: 100000 # never within the budget (paper: 7500 of ~75k)
     photometric_aug: false           # off for the short CPU schedule (paper: always on)
     pca_alignment: true              # the no-PCA row turns it off
-    max_eval_groups: 16              # the in-training frame check only; the sweep evaluates more
+    max_eval_groups: 24              # the in-training frame check only; the sweep evaluates more
     seed: 0
     synthetic:
       out_dir: data/synthetic_study
-      sequences: 400
-      frames_per_sequence: 12
+      sequences: 1600
+      frames_per_sequence: 8
       image_size: 96
       seed: 0
-      val_fraction: 0.15
+      val_fraction: 0.1
       workers: 2
       progress: false

@@ -103,7 +103,7 @@ def test_dry_run_lists_rows_and_exact_commands(tmp_path, monkeypatch, capsys):
     by_row = {r: line for r, line in zip(rows, [x for x in lines if x[:1] == "["], strict=True)}
     for name in ROWS:
         line = by_row[name]
-        if name == "mesh_n10":  # the base's own mesh size: the same run as full
+        if name == "mesh_n6":  # the base's own mesh size: the same run as full
             assert "reuses full" in line
             continue
         assert " train.py fit --config configs/study.yaml " in line

@@ -25,8 +25,8 @@ parameters:
       - configs/ablations/no_alignment.yaml
       - configs/ablations/k2.yaml
       - configs/ablations/k1.yaml
-      - configs/study/mesh_n6.yaml       # cube, 6 points per edge, M = 152
-      - configs/study/mesh_n10.yaml      # M = 488 (the base's size)
+      - configs/study/mesh_n6.yaml       # cube, 6 points per edge, M = 152 (the base's size)
+      - configs/study/mesh_n10.yaml      # M = 488
       - configs/study/mesh_n14.yaml      # M = 1016 (the paper's)
   seed_everything:
     value: 0

@@ -13,6 +13,7 @@ geometric-augmentation schedule) and the count of skipped corrupt samples
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 from typing import Any
@@ -20,6 +21,7 @@ from typing import Any
 import lightning as L
 import numpy as np
 import torch
+from lightning.pytorch.utilities import rank_zero_warn
 from torch.utils.data import DataLoader
 
 from lightning_canon.data import schema
@@ -260,15 +262,21 @@ class SequenceGroupDataModule(L.LightningDataModule):
         """Generate the synthetic dataset when configured and missing or incomplete.
 
         Incomplete means: the training shards are missing, or the generator's ``manifest.json``
-        (written last) is, as after a generation that was interrupted.
+        (written last) is, as after a generation that was interrupted. A manifest written with
+        other generator arguments (an older config) also regenerates, so that a run never
+        trains on a world its config does not describe.
         """
         if self.synthetic is None:
             return
         out_dir = self.synthetic.get("out_dir")
-        complete = out_dir is not None and (Path(out_dir) / "manifest.json").is_file()
+        manifest = Path(out_dir) / "manifest.json" if out_dir is not None else None
+        complete = manifest is not None and manifest.is_file()
         try:
             expand_shards(self.train_shards)
         except FileNotFoundError:
+            complete = False
+        if complete and not _same_generation(self.synthetic, manifest):
+            rank_zero_warn(f"{out_dir} was generated with other arguments: regenerating it")
             complete = False
         if not complete:
             from data_prep.synthetic import generate_dataset  # only the demo path needs it
@@ -397,3 +405,27 @@ class SequenceGroupDataModule(L.LightningDataModule):
             persistent_workers=persistent and self.num_workers > 0,
             pin_memory=torch.cuda.is_available(),
         )
+
+
+_IGNORED_GENERATION_KEYS = frozenset({"out_dir", "workers", "progress"})
+
+
+def _same_generation(synthetic: dict[str, Any], manifest: Path) -> bool:
+    """Whether ``manifest`` records the generator arguments of ``synthetic`` (those given).
+
+    Arguments that do not change the output (folder, worker count, progress bar) and
+    arguments left to the generator's default are not compared; an unreadable manifest
+    counts as different.
+    """
+    try:
+        recorded = json.loads(manifest.read_text()).get("arguments", {})
+    except (OSError, ValueError, AttributeError):
+        return False
+    for key, value in synthetic.items():
+        if key in _IGNORED_GENERATION_KEYS or value is None:
+            continue
+        if isinstance(value, (list, tuple)):
+            value = list(value)
+        if recorded.get(key) != value:
+            return False
+    return True

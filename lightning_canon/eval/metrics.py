@@ -33,6 +33,7 @@ __all__ = [
     "SYMMETRY_CLASSES",
     "PoseErrorMetric",
     "accuracy_at",
+    "frame_agreement",
     "rotation_error_deg",
     "summarize",
     "symmetric_rotation_error_deg",
@@ -194,6 +195,55 @@ def _stats(errors: Tensor, thresholds: Sequence[float]) -> dict[str, float]:
     }
     for thr in thresholds:
         out[f"acc{thr:g}"] = float(accuracy_at(errors, thr))
+    return out
+
+
+def frame_agreement(
+    frames: Tensor,
+    categories: Sequence[str],
+    symmetry: Tensor | Sequence[int],
+    threshold_deg: float = 30.0,
+) -> dict[str, float]:
+    """Whether the sequences of each category share one frame: the emergence measure.
+
+    ``frames[i]`` is sequence i's rotation between its aligned (cube) frame and the true
+    object frame (``R_cube_obj``, from its K views, see ``CanonModule.validation_step``).
+    Per category, the reference is the medoid frame (least median symmetry-aware distance to
+    the others, so a minority in another frame does not pull it); the agreement is the
+    fraction of the other sequences within ``threshold_deg`` of it (symmetry-aware: the object-side
+    symmetries of the class are free, and class 0 compares only the up axes). Chance for
+    random frames is about 0.01 (class 1) to 0.07 (class 0) at 30 deg.
+
+    Args:
+        frames: (N, 3, 3) rotations.
+        categories: N category names.
+        symmetry: (N,) symmetry classes.
+        threshold_deg: agreement threshold.
+
+    Returns:
+        dict: ``<category>`` -> agreement in [0, 1], for every category with at least 2
+        sequences.
+    """
+    _check_rotations(frames, "frames")
+    sym = torch.as_tensor(symmetry, dtype=torch.long).reshape(-1)
+    if frames.shape[0] != len(categories) or sym.shape[0] != len(categories):
+        raise ValueError(
+            f"{frames.shape[0]} frames, {len(categories)} categories, {sym.shape[0]} symmetries"
+        )
+    out: dict[str, float] = {}
+    for cat in sorted(set(categories)):
+        idx = [i for i, c in enumerate(categories) if c == cat]
+        if len(idx) < 2:
+            continue
+        F = frames[idx].double()
+        n = len(idx)
+        s = sym[idx]
+        pair = symmetric_rotation_error_deg(
+            F[:, None].expand(n, n, 3, 3), F[None].expand(n, n, 3, 3), s[:, None].expand(n, n)
+        )  # (n, n)
+        medoid = int(pair.median(dim=1).values.argmin())
+        others = torch.arange(n) != medoid  # the medoid agrees with itself: not counted
+        out[cat] = float((pair[medoid][others] <= threshold_deg).double().mean())
     return out
 
 

@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from lightning_canon.models.neck import group_norm
+from lightning_canon.models.neck import conv_norm
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -372,10 +372,10 @@ def _init_vit_weights(module: nn.Module) -> None:
 
 
 class _ConvBlock(nn.Sequential):
-    def __init__(self, c_in: int, c_out: int, stride: int) -> None:
+    def __init__(self, c_in: int, c_out: int, stride: int, norm: str = "group") -> None:
         super().__init__(
             nn.Conv2d(c_in, c_out, 3, stride=stride, padding=1, bias=False),
-            group_norm(c_out),
+            conv_norm(c_out, norm),
             nn.ReLU(inplace=True),
         )
 
@@ -393,6 +393,7 @@ class ConvBackbone(nn.Module):
             ``first_stride * 2**i``.
         convs_per_stage: extra stride-1 convs per stage.
         patch_size: the input side must be a multiple of this; defaults to the coarsest stride.
+        norm: ``"group"`` or ``"batch"`` (see ``lightning_canon.models.neck.conv_norm``).
     """
 
     def __init__(
@@ -401,6 +402,7 @@ class ConvBackbone(nn.Module):
         first_stride: int = 4,
         convs_per_stage: int = 1,
         patch_size: int | None = None,
+        norm: str = "group",
     ) -> None:
         super().__init__()
         if first_stride < 1 or first_stride & (first_stride - 1):
@@ -415,11 +417,11 @@ class ConvBackbone(nn.Module):
         for i, c in enumerate(channels):
             n_down = int(math.log2(first_stride)) if i == 0 else 1
             layers: list[nn.Module] = [
-                _ConvBlock(c_prev if j == 0 else c, c, 2) for j in range(n_down)
+                _ConvBlock(c_prev if j == 0 else c, c, 2, norm) for j in range(n_down)
             ]
             if n_down == 0:
-                layers.append(_ConvBlock(c_prev, c, 1))
-            layers += [_ConvBlock(c, c, 1) for _ in range(convs_per_stage)]
+                layers.append(_ConvBlock(c_prev, c, 1, norm))
+            layers += [_ConvBlock(c, c, 1, norm) for _ in range(convs_per_stage)]
             stages.append(nn.Sequential(*layers))
             c_prev = c
         self.stages = nn.ModuleList(stages)

@@ -53,12 +53,15 @@ class MaskHead(nn.Module):
         in_dim: channels of the pixel features.
         hidden: channels of the hidden 3x3 conv-GN-ReLU layers.
         num_layers: number of hidden layers.
+        norm: ``"group"`` or ``"batch"`` (see ``lightning_canon.models.neck.conv_norm``).
     """
 
-    def __init__(self, in_dim: int, hidden: int = 128, num_layers: int = 2) -> None:
+    def __init__(
+        self, in_dim: int, hidden: int = 128, num_layers: int = 2, norm: str = "group"
+    ) -> None:
         super().__init__()
         layers: list[nn.Module] = [
-            conv_gn_relu(in_dim if i == 0 else hidden, hidden, 3) for i in range(num_layers)
+            conv_gn_relu(in_dim if i == 0 else hidden, hidden, 3, norm) for i in range(num_layers)
         ]
         layers.append(nn.Conv2d(hidden if num_layers else in_dim, 1, 1))
         self.net = nn.Sequential(*layers)

@@ -200,6 +200,11 @@ class MeshDecoder(nn.Module):
         # computed once on (1, M, D) and broadcast (exact, and 1/depth of its cost saved; in
         # training, that one residual dropout mask is then shared by the batch).
         x = self.query_embed.weight[None]  # (1, M, D)
+        if not self.layers:
+            # No layer to add the encoding to: the vertex features are the grounded queries
+            # themselves, so that nearby vertices start with similar descriptors (a table of
+            # independent embeddings learns each of the M classes on its own, far slower).
+            return self.norm(x + query_pos).expand(pixel_feats.shape[0], -1, -1)
         for layer in self.layers:
             x = layer(x, query_pos, memory, memory_pos)
         return self.norm(x)

@@ -34,11 +34,28 @@ def group_norm(channels: int, max_groups: int = 32, min_group_size: int = 4) -> 
     return nn.GroupNorm(groups, channels)
 
 
-def conv_gn_relu(c_in: int, c_out: int, kernel_size: int) -> nn.Sequential:
-    """Conv (no bias) -> GroupNorm -> ReLU, 'same' padding."""
+NORMS = ("group", "batch")
+
+
+def conv_norm(channels: int, norm: str = "group") -> nn.Module:
+    """The normalisation of a conv block: ``"group"`` (:func:`group_norm`) or ``"batch"``.
+
+    GroupNorm (the paper's neck) is independent of the batch; BatchNorm trains a small CNN from
+    scratch markedly faster (the CPU demo), needs batches of several images and, across
+    processes, ``Trainer(sync_batchnorm=True)``.
+    """
+    if norm == "group":
+        return group_norm(channels)
+    if norm == "batch":
+        return nn.BatchNorm2d(channels)
+    raise ValueError(f"norm must be one of {NORMS}, got {norm!r}")
+
+
+def conv_gn_relu(c_in: int, c_out: int, kernel_size: int, norm: str = "group") -> nn.Sequential:
+    """Conv (no bias) -> GroupNorm (or BatchNorm, see :func:`conv_norm`) -> ReLU, 'same' padding."""
     return nn.Sequential(
         nn.Conv2d(c_in, c_out, kernel_size, padding=kernel_size // 2, bias=False),
-        group_norm(c_out),
+        conv_norm(c_out, norm),
         nn.ReLU(inplace=True),
     )
 
@@ -107,10 +124,12 @@ class FeaturePyramid(nn.Module):
 class PyramidPooling(nn.Module):
     """PSPNet pyramid pooling: average-pool to each scale, 1x1 conv-GN-ReLU, upsample back."""
 
-    def __init__(self, in_channels: int, channels: int, pool_scales: Sequence[int]) -> None:
+    def __init__(
+        self, in_channels: int, channels: int, pool_scales: Sequence[int], norm: str = "group"
+    ) -> None:
         super().__init__()
         self.branches = nn.ModuleList(
-            nn.Sequential(nn.AdaptiveAvgPool2d(s), conv_gn_relu(in_channels, channels, 1))
+            nn.Sequential(nn.AdaptiveAvgPool2d(s), conv_gn_relu(in_channels, channels, 1, norm))
             for s in pool_scales
         )
 
@@ -135,6 +154,7 @@ class UPerNetDecoder(nn.Module):
         in_channels: channels of each input level, finest first.
         channels: channels of every internal map and of the output.
         pool_scales: output sizes of the pyramid pooling branches.
+        norm: ``"group"`` (paper) or ``"batch"``, see :func:`conv_norm`.
     """
 
     def __init__(
@@ -142,19 +162,20 @@ class UPerNetDecoder(nn.Module):
         in_channels: Sequence[int],
         channels: int = 512,
         pool_scales: Sequence[int] = (1, 2, 3, 6),
+        norm: str = "group",
     ) -> None:
         super().__init__()
         in_channels = [int(c) for c in in_channels]
         self.out_channels = channels
-        self.ppm = PyramidPooling(in_channels[-1], channels, pool_scales)
+        self.ppm = PyramidPooling(in_channels[-1], channels, pool_scales, norm)
         self.ppm_bottleneck = conv_gn_relu(
-            in_channels[-1] + len(pool_scales) * channels, channels, 3
+            in_channels[-1] + len(pool_scales) * channels, channels, 3, norm
         )
-        self.laterals = nn.ModuleList(conv_gn_relu(c, channels, 1) for c in in_channels[:-1])
+        self.laterals = nn.ModuleList(conv_gn_relu(c, channels, 1, norm) for c in in_channels[:-1])
         self.fpn_convs = nn.ModuleList(
-            conv_gn_relu(channels, channels, 3) for _ in in_channels[:-1]
+            conv_gn_relu(channels, channels, 3, norm) for _ in in_channels[:-1]
         )
-        self.fuse = conv_gn_relu(len(in_channels) * channels, channels, 3)
+        self.fuse = conv_gn_relu(len(in_channels) * channels, channels, 3, norm)
 
     def forward(self, feats: list[torch.Tensor]) -> torch.Tensor:
         """Fuse the pyramid.

@@ -41,6 +41,9 @@ class CanonNet(nn.Module):
         attn_dropout: vertex decoder attention-weight dropout.
         embed_dim: correspondence descriptor width.
         mask_hidden: mask head hidden channels.
+        norm: normalisation of the decoder's and mask head's convs, ``"group"`` (the paper's
+            UPerNet) or ``"batch"`` (trains the small CPU network faster; see
+            ``lightning_canon.models.neck.conv_norm``).
     """
 
     def __init__(
@@ -59,6 +62,7 @@ class CanonNet(nn.Module):
         attn_dropout: float = 0.0,
         embed_dim: int = 512,
         mask_hidden: int = 128,
+        norm: str = "group",
     ) -> None:
         super().__init__()
         self.backbone = backbone
@@ -87,7 +91,7 @@ class CanonNet(nn.Module):
             raise ValueError(f'pyramid must be "vit", "native" or "auto", got "{pyramid}"')
         self.pyramid_kind = pyramid
         self.num_vertices = num_vertices
-        self.decoder = UPerNetDecoder(level_channels, decoder_channels, pool_scales)
+        self.decoder = UPerNetDecoder(level_channels, decoder_channels, pool_scales, norm)
         self.mesh_decoder = MeshDecoder(
             num_vertices,
             mesh_dim,
@@ -99,7 +103,7 @@ class CanonNet(nn.Module):
             attn_dropout,
         )
         self.correspondence_head = CorrespondenceHead(decoder_channels, mesh_dim, embed_dim)
-        self.mask_head = MaskHead(decoder_channels, mask_hidden)
+        self.mask_head = MaskHead(decoder_channels, mask_hidden, norm=norm)
 
     def forward(self, images: torch.Tensor, vertices: torch.Tensor) -> dict[str, torch.Tensor]:
         """Predict correspondences and the mask.

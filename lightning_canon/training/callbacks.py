@@ -168,8 +168,12 @@ class PnPValidation(Callback):
     - ``val/acc30``, ``val/acc15``, ``val/median_deg`` (all views pooled),
       ``val/category_acc30`` (mean over categories), ``val/acc30/<cat>``, ``val/median_deg/<cat>``;
     - ``val/pnp_ok``: fraction of evaluation views with a pose;
-    - ``val/mapping_acc30``: the mapping set scored with its own mapping (frame agreement of
-      the training sequences);
+    - ``val/mapping_acc30``: the mapping set scored with its own mapping (single views);
+    - ``val/frame_agree30``, ``val/frame_agree30/<cat>``: the emergence measure, mapping-free:
+      each training sequence of the mapping loader aligned from its views as in training, and
+      the fraction of a category's sequences whose aligned frame is within 30 deg of the
+      category's medoid frame (``lightning_canon.eval.metrics.frame_agreement``), averaged
+      over categories;
     - ``val/oracle_acc30``: ORACLE, per category the best of the 24 cube rotations chosen ON the
       evaluation set (the research code's protocol; an upper bound, not a transfer number).
 
@@ -200,10 +204,12 @@ class PnPValidation(Callback):
         self._mapping_idx = mapping_dataloader_idx
         self._eval_idx = eval_dataloader_idx
         self._outputs: dict[int, list[dict[str, Any]]] = {}
+        self._frames: dict[int, list[dict[str, Any]]] = {}
         self.last_metrics: dict[str, float] = {}
 
     def _reset(self) -> None:
         self._outputs = {}
+        self._frames = {}
 
     def _resolve_indices(self, trainer: Trainer) -> None:
         """Use the datamodule's loader names (``val_loader_names``) when it declares them."""
@@ -240,6 +246,16 @@ class PnPValidation(Callback):
             "category": outputs.get(schema.BATCH_CATEGORY, ["all"] * n),
         }
         self._outputs.setdefault(dataloader_idx, []).append(row)
+        frame = outputs.get("frame")
+        if frame is not None and frame.shape[0] > 0 and n % frame.shape[0] == 0:
+            views = n // frame.shape[0]
+            self._frames.setdefault(dataloader_idx, []).append(
+                {
+                    "frame": frame.double(),
+                    "category": list(row["category"][::views]),
+                    "symmetry": torch.as_tensor(row["symmetry"]).long()[::views],
+                }
+            )
 
     def on_validation_batch_end(
         self,
@@ -286,7 +302,11 @@ class PnPValidation(Callback):
             fit_category_mappings,
             oracle_cube_mapping,
         )
-        from lightning_canon.eval.metrics import summarize, symmetric_rotation_error_deg
+        from lightning_canon.eval.metrics import (
+            frame_agreement,
+            summarize,
+            symmetric_rotation_error_deg,
+        )
 
         ev = self._concat(_gather_objects(self._outputs.get(self._eval_idx, [])))
         mp = self._concat(_gather_objects(self._outputs.get(self._mapping_idx, [])))
@@ -321,6 +341,19 @@ class PnPValidation(Callback):
             metrics[f"{p}/mapping_acc30"] = mp_summary["overall/acc30"]
         else:
             rank_zero_warn("PnPValidation: no mapping poses; the identity mapping is used")
+
+        frames = _gather_objects(self._frames.get(self._mapping_idx, []))
+        if frames:
+            agreement = frame_agreement(
+                torch.cat([f["frame"] for f in frames]),
+                [c for f in frames for c in f["category"]],
+                torch.cat([f["symmetry"] for f in frames]),
+            )
+            if agreement:
+                metrics[f"{p}/frame_agree30"] = sum(agreement.values()) / len(agreement)
+                if self.per_category:
+                    for cat, value in agreement.items():
+                        metrics[f"{p}/frame_agree30/{cat}"] = value
 
         summary = summarize(errors_after(ev, mappings), ev["category"])
         metrics[f"{p}/acc30"] = summary["overall/acc30"]

@@ -32,6 +32,7 @@ from lightning_canon.geometry.pnp import (
     solve_pnp_batch,
 )
 from lightning_canon.geometry.rasterize import rasterize
+from lightning_canon.geometry.rotations import project_to_so3
 from lightning_canon.losses import correspondence_loss, mask_loss, masked_image_mean
 from lightning_canon.models.network import split_parameters
 from lightning_canon.training.alignment import (
@@ -92,6 +93,9 @@ class CanonModule(LightningModule):
         lora_lr: peak learning rate of the LoRA parameters.
         weight_decay: AdamW weight decay (none on norms, biases and embeddings).
         betas: AdamW betas.
+        fused_optimizer: PyTorch's fused AdamW (one kernel for all parameters: about half the
+            optimiser time of the CPU demo). Off by default: under mixed precision Lightning
+            refuses gradient clipping with a fused optimiser.
         warmup_steps: linear warm-up steps.
         tau: initial softmax temperature (``TemperatureSchedule`` updates it every step).
         readout: 3D point per pixel at inference: ``"argmax"`` vertex or ``"expected"`` point
@@ -119,6 +123,7 @@ class CanonModule(LightningModule):
         lora_lr: float = 1e-5,
         weight_decay: float = 0.05,
         betas: tuple[float, float] = (0.9, 0.999),
+        fused_optimizer: bool = False,
         warmup_steps: int = 0,
         tau: float = 0.2,
         readout: str = "argmax",
@@ -168,6 +173,44 @@ class CanonModule(LightningModule):
     def _render(self, K_feat: Tensor, R: Tensor, t: Tensor, size: tuple[int, int]):
         return rasterize(self.vertices, self.faces, K_feat.float(), R.float(), t.float(), size)
 
+    @torch.no_grad()
+    def _align_groups(self, batch: dict[str, Any], cos: Tensor):
+        """Per-sequence alignment of a batch of groups from the network's cosine logits.
+
+        Args:
+            batch: image (B, V, 3, H, W), valid (B, V, H, W) (optional), K, R_cam_seq,
+                t_cam_seq.
+            cos: (B*V, M, h, w) cosine logits of the flattened views.
+
+        Returns:
+            ``(AlignmentResult, render under the SfM cameras, K_feat (B*V, 3, 3), valid on
+            the grid (B*V, h, w))``.
+        """
+        images = batch[schema.BATCH_IMAGE]
+        B, V, _, H, W = images.shape
+        M, h, w = cos.shape[1:]
+        with torch.autocast(device_type=self.device.type, enabled=False):
+            K_feat = feature_grid_intrinsics(
+                batch[schema.BATCH_K].flatten(0, 1).float(), (H, W), (h, w)
+            )
+            valid_img = batch.get(schema.BATCH_VALID)
+            if valid_img is None:
+                valid = torch.ones(B * V, h, w, dtype=torch.bool, device=self.device)
+            else:
+                valid = valid_on_grid(valid_img.flatten(0, 1), (h, w))  # (B*V, h, w)
+            R_cam_seq = batch[schema.BATCH_R].float()
+            t = batch[schema.BATCH_T].flatten(0, 1).float()
+            seq = self._render(K_feat, R_cam_seq.flatten(0, 1), t, (h, w))
+            align = self.aligner(
+                cos.detach().view(B, V, M, h, w),
+                self.tau,
+                self.vertices,
+                seq.points.view(B, V, h, w, 3),
+                (seq.mask & valid).view(B, V, h, w),
+                step=self.global_step,
+            )
+        return align, seq, K_feat, valid
+
     def compute_losses(self, batch: dict[str, Any]) -> dict[str, Tensor]:
         """Forward, align, label and score one training batch.
 
@@ -186,27 +229,10 @@ class CanonModule(LightningModule):
         out = self(images.flatten(0, 1))  # (B*V, ...)
         cos = out["cos_logits"]  # (B*V, M, h, w)
         h, w = cos.shape[-2:]
-        M = cos.shape[1]
         with torch.no_grad(), torch.autocast(device_type=self.device.type, enabled=False):
-            K_feat = feature_grid_intrinsics(
-                batch[schema.BATCH_K].flatten(0, 1).float(), (H, W), (h, w)
-            )
-            valid_img = batch.get(schema.BATCH_VALID)
-            if valid_img is None:
-                valid = torch.ones(B * V, h, w, dtype=torch.bool, device=self.device)
-            else:
-                valid = valid_on_grid(valid_img.flatten(0, 1), (h, w))  # (B*V, h, w)
+            align, seq, K_feat, valid = self._align_groups(batch, cos)
             R_cam_seq = batch[schema.BATCH_R].float()  # (B, V, 3, 3)
             t = batch[schema.BATCH_T].flatten(0, 1).float()  # (B*V, 3)
-            seq = self._render(K_feat, R_cam_seq.flatten(0, 1), t, (h, w))
-            align = self.aligner(
-                cos.detach().view(B, V, M, h, w),
-                self.tau,
-                self.vertices,
-                seq.points.view(B, V, h, w, 3),
-                (seq.mask & valid).view(B, V, h, w),
-                step=self.global_step,
-            )
             if self.aligner.is_identity:
                 cube = seq
             else:
@@ -280,12 +306,24 @@ class CanonModule(LightningModule):
             ``entropy`` (N,) mean normalised entropy over the used pixels, ``points3d``
             (N, h, w, 3) the per-pixel 3D readout, ``mask`` (N, h, w) the pixels used.
         """
+        return self._pose_from_outputs(self(images), images.shape[-2:], K, valid, readout)
+
+    @torch.no_grad()
+    def _pose_from_outputs(
+        self,
+        out: dict[str, Tensor],
+        image_size: tuple[int, int],
+        K: Tensor,
+        valid: Tensor | None = None,
+        readout: str | None = None,
+    ) -> dict[str, Tensor]:
+        """:meth:`predict_pose` from the network outputs of (N, 3, H, W) images."""
         readout = readout or self.readout
         if readout not in READOUTS:
             raise ValueError(f"readout must be one of {READOUTS}, got {readout!r}")
-        N, _, H, W = images.shape
-        out = self(images)
+        H, W = image_size
         cos = out["cos_logits"].float()
+        N = cos.shape[0]
         h, w = cos.shape[-2:]
         with torch.autocast(device_type=self.device.type, enabled=False):
             fg = torch.sigmoid(out["mask_logits"].float()) > self.hparams.mask_threshold
@@ -341,10 +379,15 @@ class CanonModule(LightningModule):
         Returns:
             dict (CPU tensors, one entry per view): ``R_pred`` (N, 3, 3), ``ok`` (N,),
             ``R_gt`` (N, 3, 3) when the batch has ground truth, ``symmetry`` (N,),
-            ``category`` (list of N names), ``sequence_id`` (list of N), ``dataloader_idx``.
+            ``category`` (list of N names), ``sequence_id`` (list of N), ``dataloader_idx``;
+            for groups of several views with ground truth and SfM cameras, also ``frame``
+            (G, 3, 3): each sequence aligned by the aligner from its views, as in training,
+            and ``R_cube_obj`` between that aligned frame and the true object frame
+            (``lightning_canon.eval.metrics.frame_agreement`` scores how well they agree).
         """
         images, K, valid = self._flatten_views(batch)
-        pose = self.predict_pose(images, K, valid)
+        net_out = self(images)
+        pose = self._pose_from_outputs(net_out, images.shape[-2:], K, valid)
         views = batch[schema.BATCH_IMAGE].shape[1] if batch[schema.BATCH_IMAGE].ndim == 5 else 1
         out: dict[str, Any] = {
             "R_pred": pose["R"].detach().cpu(),
@@ -361,6 +404,13 @@ class CanonModule(LightningModule):
         for key in (schema.BATCH_CATEGORY, schema.BATCH_SEQUENCE):
             if key in batch:
                 out[key] = [str(c) for c in batch[key] for _ in range(views)]
+        if views > 1 and schema.BATCH_R_GT in batch and schema.BATCH_R in batch:
+            # The emergence measure: each sequence aligned from its views as in training, and
+            # its aligned frame compared with the truth, R_cube_obj = R_cam_cube^T R_cam_obj.
+            align = self._align_groups(batch, net_out["cos_logits"])[0]
+            R_cam_cube = aligned_cameras(batch[schema.BATCH_R].float(), align.R_cube_seq)
+            R_cube_obj = R_cam_cube.transpose(-1, -2) @ batch[schema.BATCH_R_GT].float()
+            out["frame"] = project_to_so3(R_cube_obj.double().sum(dim=1)).float().cpu()
         return out
 
     def test_step(self, batch: dict[str, Any], batch_idx: int, dataloader_idx: int = 0):
@@ -381,8 +431,8 @@ class CanonModule(LightningModule):
             total = trainer.max_steps if trainer.max_steps and trainer.max_steps > 0 else 1
         return int(total)
 
-    def configure_optimizers(self) -> dict[str, Any]:
-        """AdamW on three groups (decay / no_decay / LoRA) with a per-step cosine schedule."""
+    def make_optimizer(self) -> torch.optim.AdamW:
+        """AdamW on three groups: decay / no_decay (norms, biases, embeddings) / LoRA."""
         groups = split_parameters(self.net)
         hp = self.hparams
         param_groups = []
@@ -396,7 +446,13 @@ class CanonModule(LightningModule):
             param_groups.append(
                 {"params": groups["lora"], "lr": hp.lora_lr, "weight_decay": hp.weight_decay}
             )
-        optimizer = torch.optim.AdamW(param_groups, lr=hp.lr, betas=tuple(hp.betas))
+        extra = {"fused": True} if hp.fused_optimizer else {}
+        return torch.optim.AdamW(param_groups, lr=hp.lr, betas=tuple(hp.betas), **extra)
+
+    def configure_optimizers(self) -> dict[str, Any]:
+        """:meth:`make_optimizer` with a per-step cosine schedule (linear warm-up)."""
+        hp = self.hparams
+        optimizer = self.make_optimizer()
         total = self._total_steps()
         min_ratio = hp.min_lr / hp.lr if hp.lr > 0 else 1.0
         scheduler = torch.optim.lr_scheduler.LambdaLR(

@@ -1,5 +1,6 @@
 """SequenceGroupDataModule: batch keys, evaluation loaders, seeds, step in workers, errors."""
 
+import json
 import sys
 import types
 from pathlib import Path
@@ -152,7 +153,8 @@ def test_prepare_data_generates_synthetic_when_missing(tmp_path, monkeypatch):
     def generate_dataset(out_dir, **kw):
         calls.append(kw)
         write_shards(out_dir, "train", shards=1, groups_per_shard=2, V=4, size=32, P=20)
-        (Path(out_dir) / "manifest.json").write_text("{}")  # written last by the generator
+        manifest = {"arguments": {**kw, "workers": 1}}  # written last by the generator
+        (Path(out_dir) / "manifest.json").write_text(json.dumps(manifest))
         return {}
 
     monkeypatch.setitem(
@@ -171,6 +173,14 @@ def test_prepare_data_generates_synthetic_when_missing(tmp_path, monkeypatch):
     dm.setup("fit")
     assert len(calls) == 1 and calls[0] == {"sequences": 2}
     assert next(iter(dm.train_dataloader()))[schema.BATCH_IMAGE].shape[:2] == (2, 4)
+    # A config asking for another world regenerates; the worker count does not matter.
+    dm.synthetic = {"out_dir": str(out), "sequences": 2, "workers": 4}
+    dm.prepare_data()
+    assert len(calls) == 1
+    dm.synthetic = {"out_dir": str(out), "sequences": 3}
+    with pytest.warns(UserWarning, match="other arguments"):
+        dm.prepare_data()
+    assert len(calls) == 2 and calls[1] == {"sequences": 3}
 
 
 def test_geometric_augmentation_consistent_through_the_loader(shard_dir):

@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 from lightning_canon.eval.metrics import (
     PoseErrorMetric,
     accuracy_at,
+    frame_agreement,
     rotation_error_deg,
     summarize,
     symmetric_rotation_error_deg,
@@ -169,3 +170,26 @@ def test_symmetry_table_custom_file(tmp_path) -> None:
     path.write_text("category,symmetry_class\nwidget,3\n")
     with pytest.raises(ValueError, match="symmetry_class"):
         load_symmetry_table(path)
+
+
+def test_frame_agreement_counts_sequences_near_the_category_medoid():
+    g = torch.Generator().manual_seed(0)
+    shared = random_rotation(1, generator=g)[0].double()
+    small = rotation_x(torch.tensor(0.1, dtype=torch.float64))  # 5.7 deg off
+    car = [shared @ small] * 6 + list(random_rotation(4, generator=g).double())  # 6 of 10 agree
+    # A 2-fold symmetric category: a yaw flip on the object side is the same frame.
+    flip = rotation_y(torch.tensor(math.pi, dtype=torch.float64))
+    bench = [shared, shared @ flip, shared, shared @ flip]
+    frames = torch.stack(car + bench)
+    cats = ["car"] * 10 + ["bench"] * 4
+    agreement = frame_agreement(frames, cats, [1] * 10 + [2] * 4)
+    assert agreement["car"] == pytest.approx(5 / 9)  # the medoid itself is not counted
+    assert agreement["bench"] == pytest.approx(1.0)
+    # The same bench frames as an asymmetric class only half agree.
+    assert frame_agreement(frames[10:], cats[10:], [1] * 4)["bench"] == pytest.approx(1 / 3)
+    # Random frames are at chance, and a single sequence has nothing to agree with.
+    rand = random_rotation(200, generator=g).double()
+    assert frame_agreement(rand, ["x"] * 200, [1] * 200)["x"] < 0.1
+    assert frame_agreement(frames[:1], ["solo"], [1]) == {}
+    with pytest.raises(ValueError, match="categories"):
+        frame_agreement(frames, cats[:3], [1] * 14)

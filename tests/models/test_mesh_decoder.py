@@ -37,3 +37,19 @@ def test_batched_equals_per_image():
     batched = dec(feats, vertices)
     single = torch.cat([dec(feats[i : i + 1], vertices) for i in range(3)])
     torch.testing.assert_close(batched, single, atol=1e-5, rtol=1e-5)
+
+
+def test_depth_zero_features_are_grounded_in_the_vertices():
+    # Without layers the features are norm(query + MLP(xyz)): nearby vertices start alike, and
+    # the output is per image like that of a decoder with layers.
+    torch.manual_seed(0)
+    dec = MeshDecoder(3, dim=16, depth=0, pixel_dim=8)
+    vertices = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.02, 1.0], [0.0, 0.0, -1.0]])
+    out = dec(torch.rand(2, 8, 4, 4), vertices)
+    assert out.shape == (2, 3, 16)
+    near = torch.cosine_similarity(out[0, 0], out[0, 1], dim=0)
+    far = torch.cosine_similarity(out[0, 0], out[0, 2], dim=0)
+    assert near > 0.95 and far < near - 0.1
+    out.sum().backward()
+    assert dec.vertex_pos[0].weight.grad is not None
+    assert dec.query_embed.weight.grad is not None

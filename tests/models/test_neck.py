@@ -1,8 +1,9 @@
 """Feature pyramid and UPerNet decoder shapes."""
 
+import pytest
 import torch
 
-from lightning_canon.models.neck import FeaturePyramid, UPerNetDecoder, group_norm
+from lightning_canon.models.neck import FeaturePyramid, UPerNetDecoder, conv_norm, group_norm
 
 
 def test_pyramid_scales():
@@ -29,3 +30,17 @@ def test_group_norm_adapts():
     assert group_norm(24).num_groups == 6
     assert group_norm(16).num_groups == 4
     assert group_norm(3).num_groups == 1
+
+
+def test_batch_norm_option():
+    dec = UPerNetDecoder([8, 8, 16, 16], channels=24, norm="batch")
+    norms = [m for m in dec.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    assert norms and not any(isinstance(m, torch.nn.GroupNorm) for m in dec.modules())
+    sizes = [32, 16, 8, 4]
+    out = dec([torch.rand(2, c, s, s) for c, s in zip([8, 8, 16, 16], sizes, strict=True)])
+    assert out.shape == (2, 24, 32, 32)
+
+
+def test_unknown_norm_is_rejected():
+    with pytest.raises(ValueError, match="norm must be one of"):
+        conv_norm(8, "layer")

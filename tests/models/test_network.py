@@ -122,3 +122,19 @@ def test_heads_contract():
     cos = head(torch.randn(2, 6, 3, 3), torch.randn(2, 7, 5))
     assert cos.shape == (2, 7, 3, 3) and cos.abs().max() <= 1.0 + 1e-5
     assert MaskHead(6, hidden=4)(torch.randn(2, 6, 3, 3)).shape == (2, 3, 3)
+
+
+def test_batch_norm_network_for_the_cpu_demo():
+    # The demo's batch-norm variant: every conv norm is BatchNorm, its affine parameters are
+    # not decayed, and the whole network still gets gradients.
+    torch.manual_seed(0)
+    backbone = ConvBackbone(channels=(8, 16, 16, 32), first_stride=4, norm="batch")
+    net = CanonNet(backbone, num_vertices=20, **{**SMALL, "mesh_depth": 0}, norm="batch")
+    assert not any(isinstance(m, torch.nn.GroupNorm) for m in net.modules())
+    bn = [m for m in net.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    assert bn
+    decay = {id(p) for p in net.trainable_parameter_groups()["decay"]}
+    assert not any(id(m.weight) in decay for m in bn)
+    out = net(torch.rand(4, 3, 64, 64), torch.rand(20, 3) - 0.5)
+    (out["cos_logits"].square().mean() + out["mask_logits"].mean()).backward()
+    assert all(p.grad is not None for p in net.parameters())

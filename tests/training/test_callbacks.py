@@ -93,6 +93,43 @@ def test_pnp_validation_maps_conventions_per_category():
     assert metrics["val/oracle_acc30"] <= 1.0
 
 
+def test_pnp_validation_logs_frame_agreement_of_the_mapping_sequences():
+    g = torch.Generator().manual_seed(2)
+    views, groups = 3, 8
+    n = views * groups
+    R_gt = random_rotation(n, generator=g).double()
+    ok = torch.ones(n, dtype=torch.bool)
+    cats = ["car"] * n
+    shared = random_rotation(1, generator=g)[0]
+    frames = torch.stack([shared] * 6 + list(random_rotation(2, generator=g)))  # 6 of 8 agree
+    mapping = {**_outputs(R_gt, R_gt, ok, cats, [1] * n), "frame": frames.float()}
+    cb = PnPValidation()
+    cb._collect(mapping, 0)
+    cb._collect(_outputs(R_gt, R_gt, ok, cats, [1] * n), 1)
+    metrics = cb.compute()
+    assert metrics["val/frame_agree30"] == pytest.approx(5 / 7)
+    assert metrics["val/frame_agree30/car"] == pytest.approx(5 / 7)
+    cb._reset()
+    assert cb._frames == {}
+
+
+def test_validation_step_returns_the_aligned_frame_of_each_group():
+    # With the aligner off ("none"), the aligned frame is the sequence frame, so the returned
+    # frame must be R_cam_seq^T R_cam_obj of any view: R_seq_obj of the group.
+    from lightning_canon.training import SequenceAligner
+
+    torch.manual_seed(0)
+    batch = fake_batch(B=2, V=3, size=32)
+    R_seq_obj = random_rotation(2, generator=torch.Generator().manual_seed(3))
+    batch["R_cam_obj"] = batch["R_cam_seq"] @ R_seq_obj[:, None]
+    batch["symmetry"] = torch.ones(2, dtype=torch.long)
+    module = CanonModule(tiny_net(56), SequenceAligner("none"), n_per_edge=4).eval()
+    out = module.validation_step(batch, 0)
+    assert out["frame"].shape == (2, 3, 3)
+    assert torch.allclose(out["frame"], R_seq_obj, atol=1e-5)
+    assert out["R_pred"].shape == (6, 3, 3)
+
+
 def test_pnp_validation_oracle_finds_cube_rotations_and_respects_symmetry():
     g = torch.Generator().manual_seed(1)
     n = 16

@@ -131,6 +131,21 @@ def test_configure_optimizers_groups_and_cosine():
     assert math.isclose(cosine_lr_factor(0, 100, 0.1, warmup_steps=10), 0.1)
 
 
+def test_fused_optimizer_option_steps_like_the_plain_one():
+    torch.manual_seed(0)
+    plain = _module("conv", lr=1e-2)
+    fused = _module("conv", lr=1e-2, fused_optimizer=True)
+    fused.net.load_state_dict(plain.net.state_dict())
+    opts = [m.make_optimizer() for m in (plain, fused)]
+    assert opts[1].defaults["fused"] and not opts[0].defaults.get("fused")
+    for module, opt in zip((plain, fused), opts, strict=True):
+        for p in module.net.parameters():
+            p.grad = torch.ones_like(p)
+        opt.step()
+    for a, b in zip(plain.net.parameters(), fused.net.parameters(), strict=True):
+        assert torch.allclose(a, b, atol=1e-6)
+
+
 def test_mismatched_vertex_count_is_reported():
     with pytest.raises(ValueError, match="num_vertices"):
         CanonModule(tiny_net(57), n_per_edge=N_PER_EDGE)
