@@ -90,6 +90,7 @@ TABLE_COLUMNS = (
     "acc15",
     "pnp_failure_rate",
     "num_images",
+    "frame_agree30",
     "train_wall_s",
     "eval_wall_s",
     "steps",
@@ -269,6 +270,16 @@ def _display(path: Path | str) -> str:
 
 def _train_dir(out: Path, row: str) -> Path:
     return out / row / "train" / "run"
+
+
+def _last_logged(out: Path, row: str, key: str = "val/frame_agree30") -> float | None:
+    """The last value of ``key`` in the row's training ``metrics.csv`` (None if absent)."""
+    try:
+        with open(_train_dir(out, row) / "metrics.csv", newline="") as f:
+            values = [r[key] for r in csv.DictReader(f) if r.get(key) not in (None, "")]
+    except (OSError, KeyError, csv.Error):
+        return None
+    return float(values[-1]) if values else None
 
 
 def row_command(row: Row, settings: SweepSettings) -> list[str]:
@@ -509,6 +520,7 @@ def _run_row(row: Row, settings: SweepSettings, cmd: list[str]) -> dict[str, Any
     finally:
         result["eval_wall_s"] = time.perf_counter() - start
     result["steps"] = result["splits"]["val"]["global_step"]
+    result["frame_agree30"] = _last_logged(settings.out, row.name)
     result["status"] = "ok"
     return result
 
@@ -558,6 +570,8 @@ def run_sweep(rows: Sequence[Row], settings: SweepSettings, resume: bool = False
                 and prior.get("status") == "ok"
                 and _same_run(prior["command"], commands[row.name])
             ):
+                if prior.get("frame_agree30") is None:  # results written before the column
+                    prior["frame_agree30"] = _last_logged(out, prior.get("same_as") or row.name)
                 done[row.name] = prior
     to_train = [r for r in rows if r.name not in done and r.same_as is None]
     data_prep_s = 0.0
@@ -649,6 +663,7 @@ def table_lines(results: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
                 train_wall_s=result.get("train_wall_s"),
                 eval_wall_s=result.get("eval_wall_s"),
                 steps=result.get("steps"),
+                frame_agree30=result.get("frame_agree30"),
                 same_as=result.get("same_as") or "",
                 diffs=" ".join(result.get("diffs", [])),
             )
@@ -761,6 +776,15 @@ def _base_value(settings: SweepSettings, *keys: str) -> Any:
     return merged
 
 
+def _rows_wall(results: Sequence[dict[str, Any]]) -> float:
+    """Training + evaluation seconds of the rows that ran (aliases not counted twice)."""
+    return sum(
+        (r.get("train_wall_s") or 0.0) + (r.get("eval_wall_s") or 0.0)
+        for r in results
+        if not r.get("same_as")
+    )
+
+
 def _summary_md(
     results: Sequence[dict[str, Any]], settings: SweepSettings, total_s: float, data_prep_s: float
 ) -> str:
@@ -778,17 +802,18 @@ def _summary_md(
         f"Evaluation: last checkpoint, up to {settings.eval_limit or 'all'} groups per split "
         f"(all views), convention mapping fitted on up to {settings.mapping_limit or 'all'} "
         "training groups; symmetry-aware error of the mapped predictions.",
-        f"Wall time: {_fmt_duration(total_s)} in all, data preparation "
-        f"{_fmt_duration(data_prep_s)}.",
+        f"Wall time of this invocation: {_fmt_duration(total_s)} in all, data preparation "
+        f"{_fmt_duration(data_prep_s)}; the rows' own training + evaluation: "
+        f"{_fmt_duration(_rows_wall(results))} (kept across --resume).",
         "",
         "| row | val Acc@30 | val asym. | val median | val Acc@15 | val PnP fail | "
-        "held-out cat. Acc@30 | held-out median | train time | steps |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "held-out cat. Acc@30 | held-out median | frame agreement | train time | steps |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     body = []
     for r in results:
         if r["status"] != "ok":
-            body.append(f"| {r['row']} | failed: {r.get('error')} |  |  |  |  |  |  |  |  |")
+            body.append(f"| {r['row']} | failed: {r.get('error')} |  |  |  |  |  |  |  |  |  |")
             continue
         v, h = r["splits"]["val"], r["splits"]["heldout"]
 
@@ -799,7 +824,7 @@ def _summary_md(
         body.append(
             f"| {name} | {_pct(v['acc30'])} | {_pct(v['acc30_asymmetric'])} | "
             f"{deg(v['median_deg'])} | {_pct(v['acc15'])} | {_pct(v['pnp_failure_rate'])} | "
-            f"{_pct(h['acc30'])} | {deg(h['median_deg'])} | "
+            f"{_pct(h['acc30'])} | {deg(h['median_deg'])} | {_pct(r.get('frame_agree30'))} | "
             f"{_fmt_duration(r['train_wall_s'] or 0)} | {r.get('steps')} |"
         )
     checks = _checks(results)

@@ -254,3 +254,17 @@ def test_mesh_changing_rows_instantiate(diff, monkeypatch, tmp_path):
         run=False,
     )
     assert cli.model.num_vertices == cli.model.net.num_vertices
+
+
+def test_frame_agreement_column_reads_the_last_logged_value(tmp_path):
+    from lightning_canon.sweep import _last_logged
+
+    run = tmp_path / "full" / "train" / "run"
+    run.mkdir(parents=True)
+    (run / "metrics.csv").write_text(
+        "step,train/loss,val/frame_agree30\n10,1.0,\n499,,0.25\n510,0.9,\n999,,0.5\n"
+    )
+    assert _last_logged(tmp_path, "full") == 0.5
+    assert _last_logged(tmp_path, "missing") is None
+    (run / "metrics.csv").write_text("step,train/loss\n10,1.0\n")
+    assert _last_logged(tmp_path, "full") is None

@@ -16,6 +16,7 @@ PANELS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("training loss", ("train/corr_ce", "train/mask_loss")),
     ("alignment", ("train/inlier_ratio", "train/align_cos", "train/label_acc")),
     ("held-out pose (symmetry-aware)", ("val/acc30", "val/acc15", "val/mapping_acc30")),
+    ("emergence: training sequences sharing a frame", ("val/frame_agree30",)),
 )
 
 
