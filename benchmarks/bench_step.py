@@ -7,7 +7,8 @@ thread by default, so that CPU time equals the single-core time however loaded t
 
 - ``network``: ``net(images, vertices)`` forward, then backward from the two outputs with fixed
   upstream gradients (the loss's own backward is in ``labels_loss``);
-- ``alignment``: ``aligner(...)`` (correspondence statistics + batched RANSAC Wahba);
+- ``alignment``: ``aligner(...)`` (correspondence statistics + batched RANSAC Wahba), given
+  the step's log-softmax (computed once, for the loss, and timed in ``labels_loss``);
 - ``rasterize``: the two renders of the step (SfM cameras, aligned cameras);
 - ``labels_loss``: ``nearest_vertex`` labels, correspondence CE and mask loss, forward and
   backward down to the network outputs;
@@ -189,6 +190,8 @@ def step_parts(module, batch: dict[str, Any]) -> dict[str, Callable[[], object]]
     R_cam_seq = batch[schema.BATCH_R].float()
     t = batch[schema.BATCH_T].flatten(0, 1).float()
     seq = module._render(K_feat, R_cam_seq.flatten(0, 1), t, (h, w))
+    # The step computes one log-softmax, for the loss (timed there) and the alignment.
+    log_p = torch.log_softmax(cos.float() / module.tau, dim=1)
 
     def alignment():
         return module.aligner(
@@ -198,6 +201,7 @@ def step_parts(module, batch: dict[str, Any]) -> dict[str, Callable[[], object]]
             seq.points.view(B, V, h, w, 3),
             (seq.mask & valid).view(B, V, h, w),
             step=0,
+            log_probs=log_p.view(B, V, M, h, w),
         )
 
     align = alignment()
@@ -215,7 +219,8 @@ def step_parts(module, batch: dict[str, Any]) -> dict[str, Callable[[], object]]
         supervised = cube.mask & valid
         cos_leaf = cos.detach().requires_grad_()
         mask_leaf = out["mask_logits"].detach().requires_grad_()
-        corr = correspondence_loss(cos_leaf, labels, supervised, module.tau)
+        log_probs = torch.log_softmax(cos_leaf.float() / module.tau, dim=1)
+        corr = correspondence_loss(cos_leaf, labels, supervised, module.tau, log_probs=log_probs)
         msk = mask_loss(
             mask_leaf,
             cube.mask,

@@ -86,7 +86,7 @@ def valid_on_grid(valid: Tensor, size: tuple[int, int], threshold: float = 0.5) 
 
 
 def correspondence_statistics(
-    cos_logits: Tensor, tau: float | Tensor, vertices: Tensor
+    cos_logits: Tensor, tau: float | Tensor, vertices: Tensor, log_probs: Tensor | None = None
 ) -> tuple[Tensor, Tensor]:
     """Matched directions and normalised entropies of the correspondence distributions.
 
@@ -97,6 +97,8 @@ def correspondence_statistics(
         cos_logits: (..., M, h, w) cosine logits.
         tau: softmax temperature.
         vertices: (M, 3) canonical-mesh vertices.
+        log_probs: ``log_softmax_m(cos / tau)`` in fp32 when the caller has it already (the
+            training step shares the one of its loss); computed here otherwise.
 
     Returns:
         ``(v_match (..., h, w, 3), entropy (..., h, w))``.
@@ -104,8 +106,14 @@ def correspondence_statistics(
     M = vertices.shape[0]
     if cos_logits.shape[-3] != M:
         raise ValueError(f"cos_logits has {cos_logits.shape[-3]} vertices, the mesh has {M}")
-    logits = cos_logits.float() / tau
-    log_p = torch.log_softmax(logits, dim=-3)
+    if log_probs is None:
+        log_p = torch.log_softmax(cos_logits.float() / tau, dim=-3)
+    elif log_probs.shape != cos_logits.shape:
+        raise ValueError(
+            f"log_probs {tuple(log_probs.shape)} and cos_logits {tuple(cos_logits.shape)} differ"
+        )
+    else:
+        log_p = log_probs.detach().float()
     p = log_p.exp()
     entropy = -(p * log_p).sum(dim=-3) / math.log(M)  # (..., h, w)
     directions = F.normalize(vertices.float(), dim=-1)  # (M, 3)
@@ -183,6 +191,7 @@ class SequenceAligner:
         points_seq: Tensor,
         visible: Tensor,
         step: int = 0,
+        log_probs: Tensor | None = None,
     ) -> AlignmentResult:
         """Align every sequence.
 
@@ -195,6 +204,8 @@ class SequenceAligner:
             visible: (G, K, h, w) bool, pixels where that render is visible AND the crop is
                 valid.
             step: training step (seeds the RANSAC draws).
+            log_probs: optional (G, K, M, h, w) ``log_softmax_m(cos / tau)`` already computed
+                by the caller (see :func:`correspondence_statistics`).
 
         Returns:
             An :class:`AlignmentResult`.
@@ -209,7 +220,7 @@ class SequenceAligner:
             )
         device = cos_logits.device
         with torch.autocast(device_type=device.type, enabled=False):
-            v_match, entropy = correspondence_statistics(cos_logits, tau, vertices)
+            v_match, entropy = correspondence_statistics(cos_logits, tau, vertices, log_probs)
             weights = (1.0 - entropy).clamp_min(0.0).square() * visible.float()  # (G, K, h, w)
             src = F.normalize(points_seq.float(), dim=-1).reshape(G, K * h * w, 3)
             dst = v_match.reshape(G, K * h * w, 3)

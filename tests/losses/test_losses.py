@@ -107,3 +107,26 @@ def test_mask_loss_perfect_prediction_and_invalid_pixels_ignored():
     on_band = logits.clone()
     on_band[:, 4, 8] = -20.0  # boundary pixel, weight 1
     assert mask_loss(on_band, m, valid)["mask_bce"] > mask_loss(off_band, m, valid)["mask_bce"]
+
+
+def test_ce_matches_torch_cross_entropy_and_accepts_shared_log_probs():
+    torch.manual_seed(1)
+    M, B, h, w = 12, 3, 4, 5
+    target = torch.randint(0, M, (B, h, w))
+    mask = torch.ones(B, h, w, dtype=torch.bool)
+    logits = (torch.rand(B, M, h, w) * 2 - 1).requires_grad_()
+    tau = 0.2
+    reference = torch.nn.functional.cross_entropy(logits / tau, target)  # all pixels, equal count
+    out = correspondence_loss(logits, target, mask, tau)
+    assert torch.allclose(out["corr_ce"], reference, atol=1e-6)
+    shared = torch.log_softmax(logits / tau, dim=1)
+    again = correspondence_loss(logits, target, mask, tau, log_probs=shared)
+    assert torch.allclose(again["corr_ce"], reference, atol=1e-6)
+    again["loss"].backward()
+    assert logits.grad is not None and logits.grad.abs().sum() > 0
+    try:
+        correspondence_loss(logits, target, mask, tau, log_probs=shared[:, :-1])
+    except ValueError as exn:
+        assert "differ" in str(exn)
+    else:
+        raise AssertionError("a log_probs of another shape must be refused")

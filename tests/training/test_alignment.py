@@ -114,3 +114,16 @@ def test_statistics_and_valid_grid():
     valid[:, :, :5] = True
     grid = valid_on_grid(valid, (2, 2))
     assert grid[0, :, 0].all() and not grid[0, :, 1].any()
+
+
+def test_shared_log_probs_give_the_same_alignment():
+    p = _planted_problem(G=2, V=2)
+    aligner = SequenceAligner("ransac", seed=5)
+    args = (p["mesh"].vertices, p["points_seq"], p["visible"])
+    a = aligner(p["cos"], 0.05, *args, step=3)
+    log_p = torch.log_softmax(p["cos"].float() / 0.05, dim=-3).requires_grad_()
+    b = aligner(p["cos"], 0.05, *args, step=3, log_probs=log_p)
+    assert torch.allclose(a.R_cube_seq, b.R_cube_seq, atol=1e-6)
+    assert torch.allclose(a.entropy, b.entropy, atol=1e-6)
+    with pytest.raises(ValueError, match="differ"):
+        correspondence_statistics(p["cos"], 0.05, p["mesh"].vertices, log_probs=log_p[..., :1])
