@@ -20,6 +20,7 @@ import yaml
 
 from lightning_canon.sweep import TABLE_COLUMNS, main, plan_rows
 from lightning_canon.training.cli import main as cli_main
+from tests.training.training_helpers import tiny_model_override
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"
@@ -33,26 +34,7 @@ def _tiny(root: Path) -> dict:
     data = root / "data"
     return {
         "trainer": {"log_every_n_steps": 1, "check_val_every_n_epoch": 1000},
-        "model": {
-            "init_args": {
-                "net": {
-                    "init_args": {
-                        "backbone": {
-                            "class_path": "lightning_canon.models.ConvBackbone",
-                            "init_args": {"channels": [8, 16], "first_stride": 2},
-                        },
-                        "num_vertices": 56,
-                        "decoder_channels": 16,
-                        "mesh_dim": 16,
-                        "mesh_heads": 2,
-                        "mesh_ffn": 32,
-                        "embed_dim": 16,
-                        "mask_hidden": 8,
-                    }
-                },
-                "n_per_edge": 4,
-            }
-        },
+        "model": tiny_model_override(),
         "data": {
             "init_args": {
                 "train_shards": f"{data}/train-*.tar",

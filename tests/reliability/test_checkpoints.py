@@ -15,6 +15,7 @@ import yaml
 from lightning.pytorch import Trainer
 from lightning.pytorch.callbacks import ModelCheckpoint
 from reliability_helpers import FaultyRegressor, regression_loader
+from training_helpers import tiny_model_override
 
 from lightning_canon.training.reliability import AtomicCheckpointIO, UntrustedCheckpointError
 
@@ -123,26 +124,7 @@ def _tiny_run_config(root: Path, data: Path, max_steps: int) -> dict:
                 },
             ],
         },
-        "model": {
-            "init_args": {
-                "net": {
-                    "init_args": {
-                        "backbone": {
-                            "class_path": "lightning_canon.models.ConvBackbone",
-                            "init_args": {"channels": [8, 16], "first_stride": 2},
-                        },
-                        "num_vertices": 56,
-                        "decoder_channels": 16,
-                        "mesh_dim": 16,
-                        "mesh_heads": 2,
-                        "mesh_ffn": 32,
-                        "embed_dim": 16,
-                        "mask_hidden": 8,
-                    }
-                },
-                "n_per_edge": 4,
-            }
-        },
+        "model": tiny_model_override(),
         "data": {
             "init_args": {
                 "train_shards": f"{data}/train-*.tar",

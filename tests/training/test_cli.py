@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from training_helpers import tiny_model_override
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -34,27 +35,7 @@ def _overrides(root: Path, name: str) -> dict:
                 }
             ],
         },
-        "model": {
-            "init_args": {
-                "net": {
-                    "init_args": {
-                        "backbone": {
-                            "class_path": "lightning_canon.models.ConvBackbone",
-                            "init_args": {"channels": [8, 16], "first_stride": 2},
-                        },
-                        "num_vertices": 56,
-                        "decoder_channels": 16,
-                        "mesh_dim": 16,
-                        "mesh_depth": 1,
-                        "mesh_heads": 2,
-                        "mesh_ffn": 32,
-                        "embed_dim": 16,
-                        "mask_hidden": 8,
-                    }
-                },
-                "n_per_edge": 4,
-            }
-        },
+        "model": tiny_model_override(mesh_depth=1),
         "data": {
             "init_args": {
                 "train_shards": f"{data}/train-*.tar",

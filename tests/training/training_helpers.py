@@ -74,3 +74,26 @@ def tiny_net(num_vertices: int, backbone: str = "conv"):
         embed_dim=16,
         mask_hidden=8,
     )
+
+
+def tiny_model_override(**net_args) -> dict:
+    """The ``model`` block of a config override that shrinks the network to test size.
+
+    Stacked onto ``configs/demo.yaml`` or ``configs/study.yaml``: a two-stage CNN, a 56-vertex
+    cube (n = 4) and narrow heads; ``net_args`` adds or replaces ``CanonNet`` arguments.
+    """
+    net = {
+        "backbone": {
+            "class_path": "lightning_canon.models.ConvBackbone",
+            "init_args": {"channels": [8, 16], "first_stride": 2},
+        },
+        "num_vertices": 56,
+        "decoder_channels": 16,
+        "mesh_dim": 16,
+        "mesh_heads": 2,
+        "mesh_ffn": 32,
+        "embed_dim": 16,
+        "mask_hidden": 8,
+        **net_args,
+    }
+    return {"init_args": {"net": {"init_args": net}, "n_per_edge": 4}}
