@@ -150,6 +150,13 @@ class SequenceAligner:
         refine_steps: RANSAC local refinement refits.
         seed: base seed of the hypothesis draws; the draw of step s uses ``seed + s``, so a
             resumed run draws what an uninterrupted one would.
+        start_step: training steps during which every sequence keeps its initial frame (the
+            identity, i.e. the PCA frame when the data are PCA-aligned) whatever the strategy;
+            the estimated alignment takes over from this step on. The paper initialises each
+            sequence's alignment by PCA and lets the network's predictions *refine* it; a
+            global solver fed the predictions of an untrained network instead draws a random
+            rotation per sequence and step, and the labels it renders teach nothing consistent
+            (measured on the synthetic world: no emergence in 1000 steps, docs/study.md).
     """
 
     def __init__(
@@ -160,6 +167,7 @@ class SequenceAligner:
         inlier_deg: float = 25.0,
         refine_steps: int = 3,
         seed: int = 0,
+        start_step: int = 0,
     ) -> None:
         if strategy not in STRATEGIES:
             raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
@@ -169,18 +177,25 @@ class SequenceAligner:
         self.inlier_deg = float(inlier_deg)
         self.refine_steps = int(refine_steps)
         self.seed = int(seed)
+        if start_step < 0:
+            raise ValueError(f"start_step must be >= 0, got {start_step}")
+        self.start_step = int(start_step)
 
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(strategy={self.strategy!r}, iterations={self.iterations}, "
             f"sample_size={self.sample_size}, inlier_deg={self.inlier_deg}, "
-            f"refine_steps={self.refine_steps}, seed={self.seed})"
+            f"refine_steps={self.refine_steps}, seed={self.seed}, start_step={self.start_step})"
         )
 
     @property
     def is_identity(self) -> bool:
         """True for ``strategy="none"``: the aligned cameras are the SfM cameras."""
         return self.strategy == "none"
+
+    def keeps_identity(self, step: int) -> bool:
+        """True when step ``step`` returns the identity (``"none"``, or before ``start_step``)."""
+        return self.is_identity or step < self.start_step
 
     @torch.no_grad()
     def __call__(
@@ -203,7 +218,7 @@ class SequenceAligner:
                 feature resolution, in the sequence frame.
             visible: (G, K, h, w) bool, pixels where that render is visible AND the crop is
                 valid.
-            step: training step (seeds the RANSAC draws).
+            step: training step (seeds the RANSAC draws; before ``start_step`` the identity).
             log_probs: optional (G, K, M, h, w) ``log_softmax_m(cos / tau)`` already computed
                 by the caller (see :func:`correspondence_statistics`).
 
@@ -226,7 +241,7 @@ class SequenceAligner:
             dst = v_match.reshape(G, K * h * w, 3)
             flat_w = weights.reshape(G, K * h * w)
             eye = torch.eye(3, device=device).expand(G, 3, 3)
-            if self.strategy == "none":
+            if self.keeps_identity(step):
                 R, ok = eye.clone(), torch.ones(G, dtype=torch.bool, device=device)
             elif self.strategy == "wahba":
                 R, ok = weighted_wahba(src, dst, flat_w)

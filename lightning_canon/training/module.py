@@ -238,7 +238,7 @@ class CanonModule(LightningModule):
             align, seq, K_feat, valid = self._align_groups(batch, cos, log_p.detach())
             R_cam_seq = batch[schema.BATCH_R].float()  # (B, V, 3, 3)
             t = batch[schema.BATCH_T].flatten(0, 1).float()  # (B*V, 3)
-            if self.aligner.is_identity:
+            if self.aligner.keeps_identity(self.global_step):
                 cube = seq
             else:
                 R_cam_cube = aligned_cameras(R_cam_seq, align.R_cube_seq)  # (B, V, 3, 3)

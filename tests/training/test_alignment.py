@@ -88,6 +88,21 @@ def test_none_strategy_is_identity():
     assert torch.allclose(res.angle_deg, torch.zeros(2), atol=1e-4)
 
 
+def test_start_step_keeps_the_initial_frame_until_then():
+    p = _planted_problem(G=2, V=3, sphere=True)
+    aligner = SequenceAligner("ransac", start_step=10)
+    args = (p["cos"], 0.05, p["mesh"].vertices, p["points_seq"], p["visible"])
+    before = aligner(*args, step=9)
+    after = aligner(*args, step=10)
+    assert aligner.keeps_identity(9) and not aligner.keeps_identity(10)
+    assert torch.equal(before.R_cube_seq, torch.eye(3).expand(2, 3, 3))
+    assert (geodesic_deg(after.R_cube_seq, p["R_cube_seq"]) < 2.0).all()
+    # The statistics of the kept frame are still those of the predictions against it.
+    assert (before.inlier_ratio < after.inlier_ratio).all()
+    with pytest.raises(ValueError, match="start_step"):
+        SequenceAligner("ransac", start_step=-1)
+
+
 def test_aligner_is_deterministic_per_step_and_has_no_grad():
     p = _planted_problem(G=2, V=2)
     cos = p["cos"].clone().requires_grad_(True)
