@@ -526,6 +526,29 @@ def _write_outputs(out: Path, report: dict[str, Any], ev: dict[str, Any], errs: 
 
 
 # --------------------------------------------------------------------------------- evaluate
+def _untrained_copy(checkpoint: LoadedCheckpoint, seed: int, device: str) -> LoadedCheckpoint:
+    """``checkpoint`` with its module rebuilt from the file's hyperparameters at random init."""
+    import dataclasses
+
+    import torch
+
+    stored = torch.load(
+        checkpoint.path, map_location="cpu", weights_only=not checkpoint.trusted, mmap=True
+    )
+    hparams = dict(stored["hyper_parameters"])
+    instantiator = hparams.pop("_instantiator", None)
+    cls = type(checkpoint.module)
+    torch.manual_seed(seed)
+    if instantiator is not None:
+        from lightning.pytorch.cli import instantiate_module
+
+        module = instantiate_module(cls, hparams)
+    else:
+        module = cls(**hparams)
+    module = module.to(device).eval()
+    return dataclasses.replace(checkpoint, module=module, global_step=0)
+
+
 def evaluate(
     ckpt: str | Path | LoadedCheckpoint,
     data: str,
@@ -544,6 +567,9 @@ def evaluate(
     trust_checkpoint: bool = False,
     inlier_deg: float = 30.0,
     progress: bool = True,
+    mask_threshold: float | None = None,
+    untrained: bool = False,
+    seed: int = 0,
 ) -> dict[str, Any]:
     """Evaluate single-view pose on ``data`` with the paper's protocol (module docstring).
 
@@ -566,6 +592,12 @@ def evaluate(
         trust_checkpoint: allow checkpoints that need full unpickling.
         inlier_deg: inlier threshold of the robust mapping fit.
         progress: show progress bars.
+        mask_threshold: overrides the checkpoint's foreground threshold on
+            ``sigmoid(mask_logits)``; 0 uses every valid crop pixel (the mask head ignored).
+        untrained: rebuild the checkpoint's network with fresh random weights (``seed``)
+            instead of loading its weights: the untrained baseline of the same network,
+            evaluated the same way.
+        seed: the random initialisation of ``untrained``.
 
     Returns:
         The report (also ``out/summary.json``): ``results[protocol][error]`` with
@@ -594,6 +626,12 @@ def evaluate(
         if isinstance(ckpt, LoadedCheckpoint)
         else load_checkpoint(ckpt, trust_checkpoint, device, crop_size, crop_padding)
     )
+    if untrained:
+        checkpoint = _untrained_copy(checkpoint, seed, device)
+    if mask_threshold is not None:
+        if not 0.0 <= mask_threshold < 1.0:
+            raise InputError(f"--mask-threshold must be in [0, 1), got {mask_threshold}")
+        checkpoint.module.hparams.mask_threshold = float(mask_threshold)
     readout = readout or checkpoint.module.readout
     warn: list[str] = []
     if checkpoint.crop_source == "default":
@@ -673,6 +711,8 @@ def evaluate(
         "benchmark": benchmark,
         "checkpoint": str(checkpoint.path),
         "global_step": checkpoint.global_step,
+        "untrained": bool(untrained),
+        "mask_threshold": float(checkpoint.module.hparams.mask_threshold),
         "readout": readout,
         "crop_size": checkpoint.crop_size,
         "crop_padding": checkpoint.crop_padding,
@@ -757,6 +797,18 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="allow checkpoints that need full unpickling (can run code)",
     )
+    parser.add_argument(
+        "--mask-threshold",
+        type=float,
+        default=None,
+        help="foreground threshold on the mask head (default: the checkpoint's; 0 = every pixel)",
+    )
+    parser.add_argument(
+        "--untrained",
+        action="store_true",
+        help="the checkpoint's network at random init (--seed): the untrained baseline",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="random init of --untrained")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
     return parser
@@ -813,6 +865,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             device=args.device,
             trust_checkpoint=args.trust_checkpoint,
             progress=not args.no_progress,
+            mask_threshold=args.mask_threshold,
+            untrained=args.untrained,
+            seed=args.seed,
         )
         _print_summary(report)
         return EXIT_OK

@@ -258,3 +258,27 @@ def test_resolve_shards_prefers_eval_splits(tmp_path):
     assert ev.resolve_shards(str(tmp_path)) == [str(tmp_path / "heldout-000000.tar")]
     assert ev.resolve_shards(str(tmp_path), split="val") == [str(tmp_path / "val-000000.tar")]
     assert ev.resolve_shards(str(tmp_path), "mapping") == [str(tmp_path / "train-000000.tar")]
+
+
+def test_mask_threshold_and_untrained_baseline(world, tmp_path):
+    _, data = world
+    # A mask head that marks every pixel as background: no pose, unless the mask is ignored.
+    ckpt = inference_helpers.make_checkpoint(tmp_path / "bg", mask_bias=-20.0)
+    none = ev.evaluate(ckpt, str(data), progress=False)
+    assert none["pnp_failure_rate"] == 1.0 and none["mask_threshold"] == 0.5
+    every = ev.evaluate(ckpt, str(data), progress=False, mask_threshold=0.0)
+    assert every["pnp_failure_rate"] < 1.0 and every["mask_threshold"] == 0.0
+    with pytest.raises(ev.InputError, match="mask-threshold"):
+        ev.evaluate(ckpt, str(data), progress=False, mask_threshold=1.0)
+    # --untrained: the same architecture at a fresh random init, not the stored weights.
+    trained = ev.load_checkpoint(ckpt)
+    fresh = ev._untrained_copy(trained, seed=3, device="cpu")
+    again = ev._untrained_copy(trained, seed=3, device="cpu")
+    ref, new, same = (m.module.state_dict() for m in (trained, fresh, again))
+    assert ref.keys() == new.keys()
+    weights = [k for k, v in ref.items() if v.is_floating_point() and v.ndim >= 2]
+    assert any(not torch.equal(ref[k], new[k]) for k in weights)
+    assert all(torch.equal(new[k], same[k]) for k in new)
+    assert torch.equal(ref["vertices"], new["vertices"])
+    report = ev.evaluate(ckpt, str(data), progress=False, untrained=True, mask_threshold=0.0)
+    assert report["untrained"] is True and report["global_step"] == 0
