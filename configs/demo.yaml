@@ -9,7 +9,7 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_steps: 1000
+  max_steps: 2000
   max_epochs: -1
   check_val_every_n_epoch: 1        # one epoch = data.epoch_groups / data.groups_per_batch steps
   num_sanity_val_steps: 0
@@ -81,7 +81,7 @@ model:
             norm: batch              # BatchNorm: a small CNN from scratch learns far faster
         norm: batch                  # (the paper's ViT neck uses GroupNorm, the default)
         num_vertices: 152            # must equal the mesh's M (cube n_per_edge 6)
-        decoder_channels: 64
+        decoder_channels: 32         # the neck dominates the step: 32 channels, ~1.6x faster
         pool_scales: [1, 2]
         pyramid: native
         mesh_dim: 64
@@ -100,6 +100,7 @@ model:
         inlier_deg: 25.0
         refine_steps: 3
         seed: 0
+        start_step: 200            # the PCA frame first, then refined from the predictions
     mesh: cube
     n_per_edge: 6                    # M = 6 n^2 - 12 n + 8 = 152 (expected-point readout)
     corr_weight: 1.0
@@ -129,11 +130,11 @@ data:
     num_points: 256
     num_workers: 1
     shuffle_buffer: 64
-    epoch_groups: 2000               # 250 steps per epoch: validation every 250 steps
+    epoch_groups: 3200               # 400 steps per epoch: validation every 400 steps
     geometric_aug_start_step: 100000 # never within the demo (paper: 7500 of ~75k)
     photometric_aug: false           # off for the short CPU schedule (paper: always on)
     pca_alignment: true
-    max_eval_groups: 48              # per evaluation loader: 48 sequences x 8 views
+    max_eval_groups: 160             # per evaluation loader: 160 sequences x 8 views (all of val)
     seed: 0
     synthetic:
       out_dir: data/synthetic_demo

@@ -102,6 +102,7 @@ model:
         inlier_deg: 25.0
         refine_steps: 3
         seed: 0
+        start_step: 1000           # PCA frame for the first 1000 of ~75k steps, then refined
     mesh: cube
     n_per_edge: 14                   # M = 1016, 2028 faces
     corr_weight: 1.0

@@ -4,11 +4,11 @@
 #   python -m lightning_canon.sweep --base configs/study.yaml --grid configs/ablations/ --out results/study
 #
 # Budget: 8 distinct trainings (full, 5 ablations, mesh n=10 and n=14; mesh n=6 is this base)
-# must fit in 90 minutes on 2 shared CPU cores. PER-ROW BUDGET: max_steps 1000 (a fixed step
+# must fit in 90 minutes on 2 shared CPU cores. PER-ROW BUDGET: max_steps 2000 (a fixed step
 # count, not a wall-clock limit: rows with fewer views per step, K=2 and K=1, finish sooner),
 # then the last checkpoint is evaluated; no checkpoint is picked by a validation score, which
 # would tune on the split the study reports. The network, mesh and world are those of
-# configs/demo.yaml (BatchNorm CNN, M=152, 1600 sequences x 8 views); generates
+# configs/demo.yaml (BatchNorm CNN, M=152, alignment from step 200, 1600 sequences x 8 views); generates
 # data/synthetic_study/ once (about a minute). Measured durations: docs/study.md.
 seed_everything: 0
 
@@ -16,9 +16,9 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_steps: 1000
+  max_steps: 2000
   max_epochs: -1
-  check_val_every_n_epoch: 2        # one epoch = 2000 / 8 = 250 steps: a frame check at 500, 1000
+  check_val_every_n_epoch: 4        # one epoch = 2000 / 8 = 250 steps: a frame check at 1000, 2000
   num_sanity_val_steps: 0
   gradient_clip_val: 1.0
   log_every_n_steps: 10
@@ -58,7 +58,7 @@ model:
             norm: batch
         norm: batch
         num_vertices: 152            # must equal the mesh's M (cube n_per_edge 6)
-        decoder_channels: 64
+        decoder_channels: 32
         pool_scales: [1, 2]
         pyramid: native
         mesh_dim: 64
@@ -77,6 +77,7 @@ model:
         inlier_deg: 25.0
         refine_steps: 3
         seed: 0
+        start_step: 200            # as configs/demo.yaml: the PCA frame first, then refined
     mesh: cube
     n_per_edge: 6                    # M = 6 n^2 - 12 n + 8 = 152; the mesh sweep varies it
     corr_weight: 1.0
@@ -110,7 +111,7 @@ data:
     geometric_aug_start_step: 100000 # never within the budget (paper: 7500 of ~75k)
     photometric_aug: false           # off for the short CPU schedule (paper: always on)
     pca_alignment: true              # the no-PCA row turns it off
-    max_eval_groups: 24              # the in-training frame check only; the sweep evaluates more
+    max_eval_groups: 160             # the in-training frame check (20 sequences per category)
     seed: 0
     synthetic:
       out_dir: data/synthetic_study

@@ -142,8 +142,8 @@ class SweepSettings:
     overrides: tuple[Path, ...] = ()
     max_steps: int | None = None
     seed: int | None = None
-    eval_limit: int | None = 48
-    mapping_limit: int | None = 48
+    eval_limit: int | None = 160
+    mapping_limit: int | None = 160
     eval_batch_size: int = 8
     row_timeout: float | None = None
     python: str = field(default_factory=lambda: sys.executable)
@@ -905,13 +905,13 @@ def _parser() -> argparse.ArgumentParser:
         help="config stacked after --base and before each row's diff (repeatable)",
     )
     parser.add_argument(
-        "--eval-limit", type=_positive, default=48, help="evaluation groups per split (48)"
+        "--eval-limit", type=_positive, default=160, help="evaluation groups per split (160)"
     )
     parser.add_argument(
         "--mapping-limit",
         type=_positive,
-        default=48,
-        help="training groups for the convention mapping (48)",
+        default=160,
+        help="training groups for the convention mapping (160)",
     )
     parser.add_argument(
         "--row-timeout", type=float, default=None, help="stop a row's training after N seconds"

@@ -31,7 +31,7 @@ parameters:
   seed_everything:
     value: 0
   trainer.max_steps:
-    value: 1000
+    value: 2000
 command:
   - ${env}
   - python
