@@ -194,13 +194,14 @@ def step_parts(module, batch: dict[str, Any]) -> dict[str, Callable[[], object]]
     log_p = torch.log_softmax(cos.float() / module.tau, dim=1)
 
     def alignment():
+        # A step past the aligner's start_step: the steady state, RANSAC included.
         return module.aligner(
             cos.view(B, V, M, h, w),
             module.tau,
             module.vertices,
             seq.points.view(B, V, h, w, 3),
             (seq.mask & valid).view(B, V, h, w),
-            step=0,
+            step=module.aligner.start_step,
             log_probs=log_p.view(B, V, M, h, w),
         )
 
