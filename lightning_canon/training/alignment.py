@@ -153,10 +153,10 @@ class SequenceAligner:
         start_step: training steps during which every sequence keeps its initial frame (the
             identity, i.e. the PCA frame when the data are PCA-aligned) whatever the strategy;
             the estimated alignment takes over from this step on. The paper initialises each
-            sequence's alignment by PCA and lets the network's predictions *refine* it; a
-            global solver fed the predictions of an untrained network instead draws a random
-            rotation per sequence and step, and the labels it renders teach nothing consistent
-            (measured on the synthetic world: no emergence in 1000 steps, docs/study.md).
+            sequence's alignment by PCA and lets the network's predictions *refine* it; from
+            step 0 a global solver starts from an untrained network's predictions instead
+            (on the synthetic demo the delay of 200 steps measured +4.8 points of Acc@30, one
+            seed each: docs/study.md).
     """
 
     def __init__(
