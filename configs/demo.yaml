@@ -81,7 +81,7 @@ model:
             norm: batch              # BatchNorm: a small CNN from scratch learns far faster
         norm: batch                  # (the paper's ViT neck uses GroupNorm, the default)
         num_vertices: 152            # must equal the mesh's M (cube n_per_edge 6)
-        decoder_channels: 32         # the neck dominates the step: 32 channels, ~1.6x faster
+        decoder_channels: 32         # the neck dominates the network: 32 channels, about 1.3x faster steps
         pool_scales: [1, 2]
         pyramid: native
         mesh_dim: 64
