@@ -67,6 +67,22 @@ def test_training_step_logs_and_returns_a_finite_loss(strategy):
         assert float(logged["train/align_angle_deg"]) < 1e-3
 
 
+def test_labels_come_from_the_initial_frame_before_the_aligner_starts():
+    batch = fake_batch()
+    labels = {}
+    for name, aligner in {
+        "none": SequenceAligner("none"),
+        "delayed": SequenceAligner("ransac", start_step=5),  # global_step is 0 here
+        "ransac": SequenceAligner("ransac"),
+    }.items():
+        torch.manual_seed(0)
+        module = CanonModule(tiny_net(56, "conv"), aligner, n_per_edge=N_PER_EDGE)
+        module.compute_losses(batch)
+        labels[name] = module.last_targets["labels"][module.last_targets["mask"]]
+    assert torch.equal(labels["delayed"], labels["none"])
+    assert not torch.equal(labels["ransac"], labels["none"])  # a random net's alignment moves
+
+
 def test_predict_pose_shapes_and_no_pose_on_empty_mask():
     module = _module().eval()
     batch = fake_batch(B=1, V=3)
