@@ -50,12 +50,13 @@ stderr; ``--debug`` shows the traceback. Checkpoints load as in :mod:`lightning_
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
 import math
 import sys
 import tarfile
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -527,26 +528,38 @@ def _write_outputs(out: Path, report: dict[str, Any], ev: dict[str, Any], errs: 
 
 # --------------------------------------------------------------------------------- evaluate
 def _untrained_copy(checkpoint: LoadedCheckpoint, seed: int, device: str) -> LoadedCheckpoint:
-    """``checkpoint`` with its module rebuilt from the file's hyperparameters at random init."""
+    """``checkpoint`` with its module rebuilt from the stored hyperparameters at random init."""
     import dataclasses
 
     import torch
 
-    stored = torch.load(
-        checkpoint.path, map_location="cpu", weights_only=not checkpoint.trusted, mmap=True
-    )
-    hparams = dict(stored["hyper_parameters"])
+    hparams = dict(checkpoint.hyper_parameters)
     instantiator = hparams.pop("_instantiator", None)
     cls = type(checkpoint.module)
-    torch.manual_seed(seed)
-    if instantiator is not None:
-        from lightning.pytorch.cli import instantiate_module
+    with torch.random.fork_rng(devices=[]):  # the caller's random state is left as it was
+        torch.manual_seed(seed)
+        if instantiator is not None:
+            from lightning.pytorch.cli import instantiate_module
 
-        module = instantiate_module(cls, hparams)
-    else:
-        module = cls(**hparams)
+            module = instantiate_module(cls, hparams)
+        else:
+            module = cls(**hparams)
     module = module.to(device).eval()
     return dataclasses.replace(checkpoint, module=module, global_step=0)
+
+
+@contextlib.contextmanager
+def _mask_threshold(module: Any, value: float | None) -> Iterator[float]:
+    """Run with ``module``'s foreground threshold set to ``value`` (None: its own), then restore."""
+    previous = float(module.hparams.mask_threshold)
+    if value is None:
+        yield previous
+        return
+    module.hparams.mask_threshold = float(value)
+    try:
+        yield float(value)
+    finally:
+        module.hparams.mask_threshold = previous
 
 
 def evaluate(
@@ -617,6 +630,8 @@ def evaluate(
             raise InputError(f"{name} must be >= 1, got {value}")
     if batch_size < 1:
         raise InputError(f"--batch-size must be >= 1, got {batch_size}")
+    if mask_threshold is not None and not 0.0 <= mask_threshold < 1.0:
+        raise InputError(f"--mask-threshold must be in [0, 1), got {mask_threshold}")
     data_shards = resolve_shards(data, "data", split)
     mapping_shards = resolve_shards(mapping_from, "mapping") if mapping_from else None
     if out is not None and Path(out).exists() and not Path(out).is_dir():
@@ -628,39 +643,37 @@ def evaluate(
     )
     if untrained:
         checkpoint = _untrained_copy(checkpoint, seed, device)
-    if mask_threshold is not None:
-        if not 0.0 <= mask_threshold < 1.0:
-            raise InputError(f"--mask-threshold must be in [0, 1), got {mask_threshold}")
-        checkpoint.module.hparams.mask_threshold = float(mask_threshold)
     readout = readout or checkpoint.module.readout
     warn: list[str] = []
     if checkpoint.crop_source == "default":
         warn.append(f"crop size not found with the checkpoint; using {checkpoint.crop_size}")
 
-    mappings: dict[str, Any] = {}
-    global_B = None
-    if mapping_shards is not None:
-        mp = collect_predictions(
-            checkpoint,
-            mapping_shards,
-            batch_size,
-            mapping_limit if mapping_limit is not None else limit,
-            readout,
-            num_workers,
-            progress,
-            desc="mapping set",
-        )
-        mappings, global_B, mapping_info = _fit_mappings(mp, inlier_deg)
-        mapping_info["shards"] = mapping_shards
-        if not mapping_info["status"].startswith("fitted"):
-            warn.append(mapping_info["status"])
-    else:
-        warn.append(NO_MAPPING_WARNING)
-        mapping_info = {"status": "absent", "shards": None}
+    # A caller's LoadedCheckpoint (the sweep reuses one across splits) keeps its own threshold.
+    with _mask_threshold(checkpoint.module, mask_threshold) as used_threshold:
+        mappings: dict[str, Any] = {}
+        global_B = None
+        if mapping_shards is not None:
+            mp = collect_predictions(
+                checkpoint,
+                mapping_shards,
+                batch_size,
+                mapping_limit if mapping_limit is not None else limit,
+                readout,
+                num_workers,
+                progress,
+                desc="mapping set",
+            )
+            mappings, global_B, mapping_info = _fit_mappings(mp, inlier_deg)
+            mapping_info["shards"] = mapping_shards
+            if not mapping_info["status"].startswith("fitted"):
+                warn.append(mapping_info["status"])
+        else:
+            warn.append(NO_MAPPING_WARNING)
+            mapping_info = {"status": "absent", "shards": None}
 
-    ev = collect_predictions(
-        checkpoint, data_shards, batch_size, limit, readout, num_workers, progress, "evaluate"
-    )
+        ev = collect_predictions(
+            checkpoint, data_shards, batch_size, limit, readout, num_workers, progress, "evaluate"
+        )
     if mapping_shards is None:
         print(NO_MAPPING_WARNING, file=sys.stderr)
     cats = ev["category"]
@@ -712,7 +725,7 @@ def evaluate(
         "checkpoint": str(checkpoint.path),
         "global_step": checkpoint.global_step,
         "untrained": bool(untrained),
-        "mask_threshold": float(checkpoint.module.hparams.mask_threshold),
+        "mask_threshold": used_threshold,
         "readout": readout,
         "crop_size": checkpoint.crop_size,
         "crop_padding": checkpoint.crop_padding,

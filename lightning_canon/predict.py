@@ -54,7 +54,7 @@ import sys
 import warnings
 import zipfile
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -120,6 +120,8 @@ class LoadedCheckpoint:
             ``"config.yaml"``, ``"backbone"`` or ``"default"``).
         trusted: True when the file needed full unpickling (``--trust-checkpoint``).
         global_step: the training step the checkpoint was written at (-1 if unknown).
+        hyper_parameters: the stored hyperparameters as read (configs, not instances), enough
+            to rebuild the module.
     """
 
     module: Any
@@ -129,6 +131,7 @@ class LoadedCheckpoint:
     crop_source: str
     trusted: bool
     global_step: int
+    hyper_parameters: dict = field(default_factory=dict)
 
 
 def _class_paths(tree: Any) -> list[str]:
@@ -293,6 +296,7 @@ def load_checkpoint(
         crop_source=source,
         trusted=needs_trust or bool(foreign),
         global_step=int(ckpt.get("global_step", -1)),
+        hyper_parameters=dict(hparams),
     )
 
 

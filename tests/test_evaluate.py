@@ -282,3 +282,12 @@ def test_mask_threshold_and_untrained_baseline(world, tmp_path):
     assert torch.equal(ref["vertices"], new["vertices"])
     report = ev.evaluate(ckpt, str(data), progress=False, untrained=True, mask_threshold=0.0)
     assert report["untrained"] is True and report["global_step"] == 0
+
+
+def test_mask_threshold_leaves_a_callers_checkpoint_as_it_was(world):
+    ckpt, data = world
+    loaded = ev.load_checkpoint(ckpt)
+    before = float(loaded.module.hparams.mask_threshold)
+    report = ev.evaluate(loaded, str(data), progress=False, mask_threshold=0.0)
+    assert report["mask_threshold"] == 0.0
+    assert float(loaded.module.hparams.mask_threshold) == before
