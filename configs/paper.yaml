@@ -1,6 +1,7 @@
 # The paper's run: DINOv3 ViT-L/16 + LoRA, M = 1016 cube, 256 crops, K = 4 views, 8 sequences per
 # GPU on 4 GPUs (effective 32), bf16-mixed, 15 epochs (~75k steps), uCO3D shards.
-#   export DINOV3_WEIGHTS=/path/to/dinov3-vitl16     # a local save_pretrained folder or file
+#   export DINOV3_WEIGHTS=/path/to/dinov3_vitl16_pretrain_lvd1689m-8aa4cbdd.pth  # Meta's file, or a
+#                                                    # save_pretrained folder (README: DINOv3 weights)
 #   export UCO3D_SHARDS=/path/to/uco3d_shards        # written by data_prep.uco3d
 #   python train.py fit --config configs/paper.yaml [--config configs/ablations/<row>.yaml]
 seed_everything: 0

@@ -113,8 +113,11 @@ class DINOv3Backbone(nn.Module):
       a Hugging Face DINOv3 snapshot the user downloaded beforehand;
     - a single Hugging Face-format weights file (``.safetensors``, ``.bin`` or ``.pth`` state
       dict with the port's key names) with a ``config.json`` in the same folder, or with the
-      architecture given by ``config_overrides``. The original Meta checkpoints (fused ``qkv``
-      keys) must first be converted with transformers' DINOv3 conversion script.
+      architecture given by ``config_overrides``;
+    - Meta's original checkpoint as released (``dinov3_vitl16_pretrain_lvd1689m-*.pth``, fused
+      ``qkv`` keys), recognised by its key names and mapped onto the port at load time; the
+      architecture is read off its tensors (see :mod:`lightning_canon.models.dinov3_checkpoint`),
+      ``config_overrides`` still applies, and no ``config.json`` is needed.
 
     Args:
         weights: path to the weights folder or file; ``None`` builds a randomly initialised model
@@ -212,15 +215,18 @@ def _load_dinov3(weights: str | None, overrides: dict[str, Any]) -> nn.Module:
     if not path.exists():
         raise FileNotFoundError(
             f"DINOv3 weights not found at '{weights}' (set `weights` in the DINOv3Backbone "
-            "init_args to a local save_pretrained folder or weights file; nothing is downloaded, "
-            "or use weights: null with config_overrides for a random backbone)"
+            "init_args to a local save_pretrained folder, a weights file or Meta's original .pth; "
+            "nothing is downloaded, or use weights: null with config_overrides for a random "
+            "backbone)"
         )
     if path.is_dir():
         if not (path / "config.json").exists():
             raise FileNotFoundError(f"DINOv3 weights folder '{path}' has no config.json")
         return _from_pretrained(str(path), overrides)
-    # A single weights file: stage it with a config in a temporary folder so from_pretrained
-    # applies the library's key renaming for older checkpoints.
+    if _file_layout(path) == "meta":
+        return _from_meta_checkpoint(path, overrides)
+    # A single Hugging Face-format file: stage it with a config in a temporary folder so
+    # from_pretrained applies the library's key renaming for older checkpoints.
     config_path = path.parent / "config.json"
     if config_path.exists():
         config = json.loads(config_path.read_text())
@@ -249,10 +255,51 @@ def _from_pretrained(folder: str, overrides: dict[str, Any]) -> nn.Module:
     bad = {k: sorted(map(str, info[k]))[:5] for k in ("missing_keys", "mismatched_keys") if info[k]}
     if bad:
         raise ValueError(
-            f"DINOv3 weights in '{folder}' do not match the DINOv3ViTModel architecture: {bad} "
-            "(original Meta checkpoints must be converted to the Hugging Face layout first)"
+            f"DINOv3 weights in '{folder}' do not match the DINOv3ViTModel architecture: {bad}"
         )
     return model
+
+
+def _file_layout(path: Path) -> str:
+    """``"meta"`` or ``"hf"`` from the key names of a weights file (tensors not read)."""
+    from lightning_canon.models.dinov3_checkpoint import checkpoint_layout, read_weights_file
+
+    if path.suffix == ".safetensors":
+        from safetensors import safe_open
+
+        with safe_open(str(path), framework="pt") as f:
+            keys = list(f.keys())
+    else:
+        keys = list(read_weights_file(path))  # memory-mapped: names only cost little
+    return checkpoint_layout(keys, path)
+
+
+def _from_meta_checkpoint(path: Path, overrides: dict[str, Any]) -> nn.Module:
+    """Builds ``DINOv3ViTModel`` from a state dict in Meta's original key layout (float32).
+
+    The architecture and the key mapping are checked on a meta-device model first, so a
+    mismatched file fails before the full-size model is allocated.
+    """
+    from transformers import DINOv3ViTConfig, DINOv3ViTModel
+
+    from lightning_canon.models.dinov3_checkpoint import meta_config, meta_to_hf, read_weights_file
+
+    state = read_weights_file(path)
+    try:
+        config = DINOv3ViTConfig(**meta_config(state, overrides))
+        with torch.device("meta"):
+            skeleton = DINOv3ViTModel(config)
+        converted = meta_to_hf(
+            state, skeleton.state_dict(), config.hidden_size, bool(config.key_bias)
+        )
+    except ValueError as err:
+        raise ValueError(
+            f"DINOv3 weights '{path}' (Meta's original key layout) do not map onto "
+            f"DINOv3ViTModel: {err}"
+        ) from None
+    model = DINOv3ViTModel(config)
+    model.load_state_dict(converted, strict=True)
+    return model.float().eval()
 
 
 class _ViTBlock(nn.Module):
