@@ -108,10 +108,10 @@ def read_weights_file(path: Path) -> dict[str, torch.Tensor]:
             state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
         except RuntimeError:  # files in the legacy (non-zip) format cannot be memory-mapped
             state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:
-        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+    except Exception as err:  # torch's messages run over many lines; the type says enough
         raise ValueError(
-            f"DINOv3 weights file '{path}' is not a tensors-only state dict ({first})"
+            f"DINOv3 weights file '{path}' is not a tensors-only state dict (torch.load with "
+            f"weights_only=True failed: {type(err).__name__})"
         ) from None
     if not isinstance(state, Mapping) or not all(
         isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()

@@ -279,6 +279,22 @@ def test_uninitialised_bias_mask_is_refused(tmp_path):
     assert "bias_mask holds NaN" in _one_line_error(tmp_path / "nan.pth")
 
 
-def test_a_pickled_object_is_refused(tmp_path):
+def test_a_pickled_object_or_garbage_is_refused(tmp_path):
     torch.save({"model": {"cls_token": torch.zeros(1)}, "args": object()}, tmp_path / "p.pth")
     assert "not a tensors-only state dict" in _one_line_error(tmp_path / "p.pth")
+    (tmp_path / "g.pth").write_bytes(b"not a torch file")
+    assert "not a tensors-only state dict" in _one_line_error(tmp_path / "g.pth")
+
+
+def test_legacy_torch_save_format(tmp_path):
+    sd = meta_state_dict(seed=4)
+    torch.save(sd, tmp_path / "legacy.pth", _use_new_zipfile_serialization=False)
+    net = DINOv3Backbone(str(tmp_path / "legacy.pth"), layers=(1,), lora_rank=0).eval()
+    images = torch.rand(1, 3, 32, 32)
+    with torch.no_grad():
+        torch.testing.assert_close(
+            net(images)[0],
+            meta_reference_features(sd, net.normalize(images), layers=(1,))[0],
+            atol=2e-5,
+            rtol=1e-4,
+        )
