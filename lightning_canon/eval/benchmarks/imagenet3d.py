@@ -9,11 +9,16 @@ On-disk layouts (both are read)::
 Each ``.npz`` holds ``annotations``: an object array of per-object dicts with ``azimuth``,
 ``elevation``, ``theta`` (radians), ``distance``, ``focal``, ``viewport``, ``px``, ``py``,
 ``bbox`` (x1, y1, x2, y2), ``class``, ``cad_index``, ``object_status`` (``status_good`` /
-``status_partially`` / ``status_barely`` / ``status_bad``), ``height``, ``width``. Objects with
-``status_bad`` or ``distance <= 0`` are skipped. Poses use the Pascal3D+ camera model
-(:func:`.pascal3d.viewpoint_to_opencv` with ``degrees=False``); pixel coordinates are taken as
-continuous (no MATLAB offset). Optional CAD meshes ``CAD/<cat>/<cad_index:02d>.off`` give the
-stored 3D points (their vertices).
+``status_partially`` / ``status_barely`` / ``status_bad``), ``ignore``, ``height``, ``width``.
+Objects kept: those with ``distance > 0``, ``ignore == 0`` (where the field is present; the
+release's own preprocessing skips ``ignore > 0`` and ``distance <= 0``) and a status other than
+``status_bad``; ``status_partially`` and ``status_barely`` are kept (the status is stored in
+``extra``). Poses use the Pascal3D+ camera model (:func:`.pascal3d.viewpoint_to_opencv` with
+``degrees=False``, the projection of the release's ``render_utils.proj2d``); pixel coordinates are
+taken as continuous (no MATLAB offset). The CAD meshes ``CAD/<cat>/<cad_index:02d>.off`` are in
+the z-up Pascal3D+ CAD frame, so poses and the stored 3D points (the optional meshes' vertices)
+are expressed in the +y-up object frame with :func:`.pascal3d.cad_to_object_frame`.
+``categories`` keeps only the named category folders (default: all).
 
 Security: the per-object dicts are pickled inside the ``.npz``, so reading them needs
 ``allow_pickle=True``, which can execute code from the file. That happens only here, in the
@@ -23,13 +28,18 @@ downstream ever unpickles: the shards hold only jpg/png/json/npy (no pickle).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from lightning_canon.eval.benchmarks.common import EntryFault, EvalRecord
-from lightning_canon.eval.benchmarks.pascal3d import viewpoint_to_opencv
+from lightning_canon.eval.benchmarks.pascal3d import (
+    cad_to_object_frame,
+    resolve_categories,
+    viewpoint_to_opencv,
+)
 from lightning_canon.eval.symmetry import normalize_category, symmetry_of
 
 __all__ = ["NAME", "ImageNet3DAdapter", "read_off_vertices"]
@@ -65,10 +75,24 @@ def _get(obj: dict[str, Any], name: str) -> Any:
 
 
 class ImageNet3DAdapter:
-    """ImageNet3D objects (``--split test`` reads the ``val`` lists)."""
+    """ImageNet3D objects (``--split test`` reads the ``val`` lists).
+
+    Args:
+        categories: category folders to keep: ``"all"`` (the default), a comma-separated string
+            or a sequence of names.
+    """
 
     name = NAME
     split_files = {"test": "val", "val": "val", "train": "train"}
+    category_sets: dict[str, tuple[str, ...]] = {"all": ()}
+
+    def __init__(self, categories: str | Sequence[str] | None = None) -> None:
+        self.categories = resolve_categories(categories, self.category_sets) or None
+
+    def _keep(self, folder: Path) -> bool:
+        return folder.is_dir() and (
+            self.categories is None or normalize_category(folder.name) in self.categories
+        )
 
     def _layout(self, root: Path) -> str:
         return "split" if (root / "annotations").is_dir() else "flat"
@@ -79,7 +103,7 @@ class ImageNet3DAdapter:
         out: list[str] = []
         if self._layout(root) == "split":
             suffix = self.split_files.get(split, split)
-            for cat_dir in sorted(p for p in (root / "annotations").iterdir() if p.is_dir()):
+            for cat_dir in sorted(p for p in (root / "annotations").iterdir() if self._keep(p)):
                 lst = root / "lists" / f"{cat_dir.name}_imagenet_{suffix}.txt"
                 if lst.is_file():
                     ids = [s.strip() for s in lst.read_text().splitlines() if s.strip()]
@@ -87,7 +111,7 @@ class ImageNet3DAdapter:
                     ids = sorted(p.stem for p in cat_dir.glob("*.npz"))
                 out += [f"{cat_dir.name}/{i}" for i in ids]
         else:
-            for cat_dir in sorted(p for p in root.iterdir() if p.is_dir()):
+            for cat_dir in sorted(p for p in root.iterdir() if self._keep(p)):
                 out += [f"{cat_dir.name}/{p.stem}" for p in sorted(cat_dir.glob("*.npz"))]
         if not out:
             raise FileNotFoundError(f"no ImageNet3D annotations under {root}")
@@ -123,6 +147,8 @@ class ImageNet3DAdapter:
                     raise EntryFault("unreadable_annotation", f"object {k} is not a dict")
                 if obj.get("object_status", "status_good") == "status_bad":
                     raise EntryFault("bad_status", f"{entry} object {k}")
+                if float(obj.get("ignore", 0) or 0) > 0:
+                    raise EntryFault("ignored", f"{entry} object {k}: ignore > 0")
                 if float(_get(obj, "distance")) <= 0:
                     raise EntryFault("no_viewpoint", f"{entry} object {k}: distance <= 0")
                 cam = viewpoint_to_opencv(
@@ -149,6 +175,7 @@ class ImageNet3DAdapter:
                 if verts is not None and len(verts):
                     step = max(1, len(verts) // MAX_POINTS)
                     points = verts[::step][:MAX_POINTS]
+            R_obj, points = cad_to_object_frame(cam.R, points)
             out.append(
                 EvalRecord(
                     key=f"{entry.replace('/', '_')}_{k:02d}",
@@ -157,7 +184,7 @@ class ImageNet3DAdapter:
                     split=split,
                     box=box,
                     K=cam.K,
-                    R_gt=cam.R,
+                    R_gt=R_obj,
                     t_gt=cam.t,
                     symmetry=symmetry_of(category, default=1),
                     image_path=image_path,

@@ -10,10 +10,15 @@ On-disk layout (``ROOT = ObjectNet3D``)::
     Image_sets/{train,val,test}.txt
     CAD/mat/<cls>.mat             optional CAD models (keypoint fields, as Pascal3D+)
 
-Poses follow the Pascal3D+ camera model (:func:`.pascal3d.viewpoint_to_opencv`). The Common3D
-evaluation keeps 20 categories (:data:`COMMON3D_CATEGORIES`); ``--split test`` reads
-``Image_sets/test.txt`` and falls back to ``val.txt`` when the release has no test list (the
-public test images come without annotations).
+Poses follow the Pascal3D+ camera model (:func:`.pascal3d.viewpoint_to_opencv`, the same
+``project_3d.m`` as the Pascal3D+ toolbox) and are expressed in the +y-up object frame by
+:func:`.pascal3d.cad_to_object_frame` (the CAD models are z-up, as Pascal3D+'s). The Common3D
+evaluation keeps 20 categories (:data:`COMMON3D_CATEGORIES`, the default; :data:`CATEGORY_SETS`
+also has ``all``: every category); ``--split test`` reads ``Image_sets/test.txt`` and falls back
+to ``val.txt`` when the release has no test list (the public test images come without
+annotations). Objects kept: every object of a kept category with a fine viewpoint
+(``distance > 0``); ``truncated``/``occluded``/``difficult`` are kept in ``extra`` and filter
+nothing.
 """
 
 from __future__ import annotations
@@ -29,9 +34,10 @@ from lightning_canon.eval.benchmarks.pascal3d import (
     mat_field,
     objects_from_record,
     read_ids,
+    resolve_categories,
 )
 
-__all__ = ["COMMON3D_CATEGORIES", "NAME", "ObjectNet3DAdapter"]
+__all__ = ["CATEGORY_SETS", "COMMON3D_CATEGORIES", "NAME", "ObjectNet3DAdapter"]
 
 NAME = "objectnet3d"
 COMMON3D_CATEGORIES = (
@@ -56,19 +62,26 @@ COMMON3D_CATEGORIES = (
     "toilet",
     "tvmonitor",
 )
+# "all": an empty selection keeps every category of the release
+CATEGORY_SETS: dict[str, tuple[str, ...]] = {"common3d": COMMON3D_CATEGORIES, "all": ()}
 
 
 class ObjectNet3DAdapter:
     """ObjectNet3D images of the Common3D categories.
 
     Args:
-        categories: categories to keep (default: the 20 of :data:`COMMON3D_CATEGORIES`).
+        categories: categories to keep: a name of :data:`CATEGORY_SETS` (``"common3d"``, the
+            default 20; ``"all"``), a comma-separated string or a sequence of names.
     """
 
     name = NAME
+    category_sets = CATEGORY_SETS
 
-    def __init__(self, categories: Sequence[str] | None = None) -> None:
-        self.categories = tuple(categories) if categories else COMMON3D_CATEGORIES
+    def __init__(self, categories: str | Sequence[str] | None = None) -> None:
+        chosen = resolve_categories(categories, CATEGORY_SETS)
+        self.categories: tuple[str, ...] | None = (
+            COMMON3D_CATEGORIES if chosen is None else (chosen or None)
+        )
         self._cads: dict[str, list[dict[str, np.ndarray]] | None] = {}
         self.split_file: Path | None = None
 

@@ -27,8 +27,24 @@ form (``F = diag(1, -1, -1)``): ``R = F R_gl``, ``t = F R_gl (-C) = (0, 0, d)``,
 centres on integers, so every 2D quantity is shifted by ``-0.5`` into our continuous pixels
 (edges on integers).
 
+The CAD frame is z-up: the azimuth turns the camera about the CAD +z axis and the camera height
+is ``d sin e``; azimuth 0 views the model from its -y side. The evaluation's object frame is
++y up, +z front (the symmetry-aware error and the convention mapping turn about +y), so every
+record is expressed in it once, here: ``x_obj = CAD_TO_OBJECT @ x_cad`` with ``CAD_TO_OBJECT =
+Rx(-90 deg)`` (CAD +z -> +y, CAD -y -> +z, +x stays), hence ``R_gt = R_cad @ CAD_TO_OBJECT.T``
+and the stored keypoints are ``CAD_TO_OBJECT @ x_cad``. A turn of the azimuth by ``delta`` is then
+``R_gt @ R_y(-delta)``: a bottle seen at azimuths ``a`` and ``a + 90`` and a dining table at ``a``
+and ``a + 180`` score 0 deg under their symmetry classes (0 and 2).
+
+Objects kept: every object of the entry's class whose viewpoint is fine (``distance > 0``);
+the ``truncated``, ``occluded`` and ``difficult`` flags are kept in ``extra`` and filter nothing.
+:data:`CATEGORY_SETS` names the category selections: ``all`` (the 12 categories, the default)
+and ``common3d`` (the 7-category protocol of Common3D: bicycle, bus, car, chair, motorbike,
+sofa, tvmonitor).
+
 The same ``record`` format is used by ObjectNet3D (:mod:`.objectnet3d`) and the same angles (in
-radians) by ImageNet3D (:mod:`.imagenet3d`); both reuse :func:`viewpoint_to_opencv`.
+radians) by ImageNet3D (:mod:`.imagenet3d`); both reuse :func:`viewpoint_to_opencv` and
+:func:`cad_to_object_frame`.
 """
 
 from __future__ import annotations
@@ -43,16 +59,21 @@ from lightning_canon.eval.benchmarks.common import EntryFault, EvalRecord
 from lightning_canon.eval.symmetry import normalize_category, symmetry_of
 
 __all__ = [
+    "CAD_TO_OBJECT",
     "CATEGORIES",
+    "CATEGORY_SETS",
+    "COMMON3D_CATEGORIES",
     "MATLAB_TO_CONTINUOUS",
     "NAME",
     "Pascal3DAdapter",
     "ViewpointCamera",
+    "cad_to_object_frame",
     "load_cads",
     "load_mat",
     "mat_field",
     "objects_from_record",
     "read_ids",
+    "resolve_categories",
     "viewpoint_to_opencv",
 ]
 
@@ -71,7 +92,12 @@ CATEGORIES = (
     "train",
     "tvmonitor",
 )
+# The 7 categories of Common3D's Pascal3D+ protocol (the paper's category-level comparison).
+COMMON3D_CATEGORIES = ("bicycle", "bus", "car", "chair", "motorbike", "sofa", "tvmonitor")
+CATEGORY_SETS: dict[str, tuple[str, ...]] = {"all": CATEGORIES, "common3d": COMMON3D_CATEGORIES}
 MATLAB_TO_CONTINUOUS = -0.5  # MATLAB pixel (1-based, centres on integers) -> continuous pixel
+# x_obj = CAD_TO_OBJECT @ x_cad: Rx(-90 deg) takes the z-up CAD frame to the +y-up object frame.
+CAD_TO_OBJECT = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 
 
 class ViewpointCamera(NamedTuple):
@@ -120,7 +146,8 @@ def viewpoint_to_opencv(
         pixel_offset: added to ``px``, ``py`` to reach continuous pixel coordinates.
 
     Returns:
-        :class:`ViewpointCamera` ``(K, R, t)`` in float64.
+        :class:`ViewpointCamera` ``(K, R, t)`` in float64, ``R`` of the z-up CAD frame
+        (:func:`cad_to_object_frame` turns it into the object frame of the records).
     """
     a, e, th = np.deg2rad([azimuth, elevation, theta]) if degrees else (azimuth, elevation, theta)
     R_gl = _rz(th) @ _rx(e - np.pi / 2) @ _rz(-a)
@@ -129,6 +156,63 @@ def viewpoint_to_opencv(
     f = float(focal) * float(viewport)
     K = np.array([[f, 0.0, px + pixel_offset], [0.0, f, py + pixel_offset], [0.0, 0.0, 1.0]])
     return ViewpointCamera(K, R, t)
+
+
+def cad_to_object_frame(
+    R_cad: np.ndarray, points_cad: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """A pose and points in the z-up CAD frame -> the +y-up object frame of the evaluation.
+
+    Args:
+        R_cad: (3, 3) object-to-camera rotation of the CAD frame, ``x_cam = R_cad @ x_cad + t``.
+        points_cad: (P, 3) points in the CAD frame, or None.
+
+    Returns:
+        ``(R_cad @ CAD_TO_OBJECT.T, points_cad @ CAD_TO_OBJECT.T)``: the same camera and points,
+        with ``x_cam = R @ x_obj + t`` for ``x_obj = CAD_TO_OBJECT @ x_cad``.
+    """
+    R = np.asarray(R_cad, dtype=np.float64) @ CAD_TO_OBJECT.T
+    if points_cad is None:
+        return R, None
+    return R, np.asarray(points_cad, dtype=np.float64).reshape(-1, 3) @ CAD_TO_OBJECT.T
+
+
+def resolve_categories(
+    spec: str | Sequence[str] | None,
+    sets: dict[str, tuple[str, ...]],
+    known: Sequence[str] | None = None,
+) -> tuple[str, ...] | None:
+    """A category selection: a name of ``sets``, a comma-separated list, or a sequence of names.
+
+    Args:
+        spec: the selection; None or ``""`` gives None (the adapter's default).
+        sets: named selections (``"all"`` may map to an empty tuple, meaning every category).
+        known: the benchmark's category list, when it has a closed one; names outside it raise.
+
+    Returns:
+        Normalised category names, ``()`` for "every category", or None.
+
+    Raises:
+        ValueError: an unknown name (one line, listing the choices).
+    """
+    if spec is None or (isinstance(spec, str) and not spec.strip()):
+        return None
+    if isinstance(spec, str):
+        key = spec.strip().lower()
+        if key in sets:
+            return tuple(sets[key])
+        names = [s for s in (part.strip() for part in spec.split(",")) if s]
+    else:
+        names = list(spec)
+    out = tuple(normalize_category(n) for n in names)
+    if known is not None:
+        unknown = sorted(set(out) - set(known))
+        if unknown:
+            raise ValueError(
+                f"unknown categories {unknown}; choose a set {sorted(sets)} or names from "
+                f"{sorted(known)}"
+            )
+    return out
 
 
 def mat_field(struct: Any, name: str, default: Any = None) -> Any:
@@ -290,6 +374,7 @@ def objects_from_record(
             idx = int(np.asarray(cad_index).reshape(-1)[0]) - 1
             cad = models[idx] if 0 <= idx < len(models) else None
         points, points_2d, names = _keypoints(obj, cad)
+        R_obj, points = cad_to_object_frame(cam.R, points)
         flags = {f: int(np.asarray(mat_field(obj, f, 0)).reshape(-1)[0]) for f in _FLAGS}
         out.append(
             EvalRecord(
@@ -299,7 +384,7 @@ def objects_from_record(
                 split=split,
                 box=box,
                 K=cam.K,
-                R_gt=cam.R,
+                R_gt=R_obj,
                 t_gt=cam.t,
                 symmetry=symmetry_of(category, default=1),
                 image_path=image_path,
@@ -323,14 +408,20 @@ class Pascal3DAdapter:
     """Pascal3D+ ImageNet images (``--split test`` reads the ``val`` image sets).
 
     Args:
-        categories: categories to convert (default: all 12).
+        categories: categories to convert: a name of :data:`CATEGORY_SETS` (``"all"``,
+            ``"common3d"``), a comma-separated string or a sequence of names (default: all 12).
+
+    Raises:
+        ValueError: a category outside the 12 of Pascal3D+.
     """
 
     name = NAME
     split_files = {"test": "val", "val": "val", "train": "train"}
+    category_sets = CATEGORY_SETS
 
-    def __init__(self, categories: Sequence[str] | None = None) -> None:
-        self.categories = tuple(categories) if categories else CATEGORIES
+    def __init__(self, categories: str | Sequence[str] | None = None) -> None:
+        chosen = resolve_categories(categories, CATEGORY_SETS, CATEGORIES)
+        self.categories = chosen or CATEGORIES
         self._cads: dict[str, list[dict[str, np.ndarray]] | None] = {}
 
     def entries(self, root: Path, split: str) -> list[str]:
