@@ -3,7 +3,8 @@
 Usage::
 
     python -m data_prep.benchmarks NAME --root ROOT --out OUT [--split test] [--size 256]
-        [--limit N] [--samples-per-shard 256] [--frame-stride 30]
+        [--limit N] [--samples-per-shard 256] [--frame-stride 30] [--categories SEL]
+        [--objectron-source {videos,oa2}]
 
 ``NAME`` is one of :data:`lightning_canon.eval.benchmarks.BENCHMARKS` (pascal3d, objectnet3d,
 imagenet3d, real275, omni6dpose, objectron). Every annotated object becomes one ``V = 1`` sample
@@ -14,6 +15,14 @@ file, no viewpoint, empty mask, ...) is skipped and reported; the run goes on. `
 stops after ``N`` written samples. ``OUT/manifest.json`` (written last) records the benchmark,
 split, options, shards, counts per category, the skipped entries with their reason, and the
 categories missing from the packaged symmetry table (evaluated as asymmetric, class 1).
+
+``--categories`` selects categories for pascal3d, objectnet3d, imagenet3d and the OrientAnything
+V2 Objectron crops: a named set (pascal3d: ``all`` = the 12, the default, or ``common3d`` = the
+7 of Common3D's protocol; objectnet3d: ``common3d`` = the 20, the default, or ``all``;
+imagenet3d and oa2: ``all``) or a comma-separated list. ``--objectron-source oa2`` reads
+OrientAnything V2's Objectron test crops and ``objectron_meta.csv``
+(:mod:`lightning_canon.eval.benchmarks.objectron_oa2`, the set the paper scores) instead of
+sampling the raw videos (``videos``, the default).
 
 REAL275 pickles and ImageNet3D's pickled ``.npz`` records are unpickled by their adapters, so
 converting those benchmarks requires trusting the downloaded files; the shards written here
@@ -35,9 +44,46 @@ from lightning_canon.data import schema
 from lightning_canon.eval.benchmarks import BENCHMARKS, EntryFault, get_adapter, record_to_group
 from lightning_canon.eval.symmetry import load_symmetry_table
 
-__all__ = ["convert", "main"]
+__all__ = ["build_adapter", "convert", "main"]
 
 MANIFEST = "manifest.json"
+CATEGORY_BENCHMARKS = ("pascal3d", "objectnet3d", "imagenet3d")
+OBJECTRON_SOURCES = ("videos", "oa2")
+
+
+def build_adapter(
+    name: str,
+    frame_stride: int | None = None,
+    categories: str | None = None,
+    objectron_source: str = "videos",
+) -> tuple[Any, dict[str, Any]]:
+    """The adapter for ``name`` with the converter's options, and those options as a dict.
+
+    Raises:
+        ValueError: an option that does not apply to the benchmark, or unknown categories.
+    """
+    if objectron_source not in OBJECTRON_SOURCES:
+        raise ValueError(f"--objectron-source must be one of {list(OBJECTRON_SOURCES)}")
+    oa2 = name == "objectron" and objectron_source == "oa2"
+    if objectron_source != "videos" and name != "objectron":
+        raise ValueError("--objectron-source applies to objectron only")
+    if categories and not (name in CATEGORY_BENCHMARKS or oa2):
+        raise ValueError(
+            f"--categories applies to {', '.join(CATEGORY_BENCHMARKS)} and objectron "
+            "--objectron-source oa2"
+        )
+    if frame_stride and oa2:
+        raise ValueError("--frame-stride applies to the objectron videos, not the oa2 crops")
+    kwargs: dict[str, Any] = {}
+    if name == "objectron" and frame_stride:
+        kwargs["frame_stride"] = frame_stride
+    if categories:
+        kwargs["categories"] = categories
+    if oa2:
+        from lightning_canon.eval.benchmarks.objectron_oa2 import OA2ObjectronAdapter
+
+        return OA2ObjectronAdapter(**kwargs), {**kwargs, "objectron_source": "oa2"}
+    return get_adapter(name, **kwargs), kwargs
 
 
 def convert(
@@ -50,6 +96,8 @@ def convert(
     samples_per_shard: int = 256,
     frame_stride: int | None = None,
     show_progress: bool = True,
+    categories: str | None = None,
+    objectron_source: str = "videos",
 ) -> dict[str, Any]:
     """Convert benchmark ``name`` at ``root`` into shards under ``out``.
 
@@ -63,14 +111,16 @@ def convert(
         samples_per_shard: samples per tar.
         frame_stride: Objectron only: keep every n-th annotated frame.
         show_progress: draw a tqdm bar over the entries.
+        categories: a named category set or a comma-separated list (see the module docstring).
+        objectron_source: Objectron only: ``"videos"`` (raw videos) or ``"oa2"`` (OrientAnything
+            V2's crops).
 
     Returns:
         The manifest (also written to ``out/manifest.json``).
     """
     from tqdm import tqdm
 
-    kwargs = {"frame_stride": frame_stride} if name == "objectron" and frame_stride else {}
-    adapter = get_adapter(name, **kwargs)
+    adapter, kwargs = build_adapter(name, frame_stride, categories, objectron_source)
     root, out = Path(root), Path(out)
     entries = adapter.entries(root, split)
     skipped: list[dict[str, str]] = []
@@ -152,12 +202,29 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--frame-stride", type=int, default=None, help="objectron: every n-th annotated frame"
     )
+    p.add_argument(
+        "--categories",
+        default=None,
+        help="pascal3d/objectnet3d/imagenet3d/oa2: a category set (pascal3d: all, common3d; "
+        "objectnet3d: common3d, all) or a comma-separated list",
+    )
+    p.add_argument(
+        "--objectron-source",
+        choices=OBJECTRON_SOURCES,
+        default="videos",
+        help="objectron: sample the raw videos (default) or read OrientAnything V2's crops (oa2)",
+    )
     return p.parse_args(argv)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """CLI entry point; returns the exit code (0, or 1 when nothing could be converted)."""
     args = _parse(argv)
+    try:
+        build_adapter(args.name, args.frame_stride, args.categories, args.objectron_source)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     manifest = convert(
         args.name,
         args.root,
@@ -167,6 +234,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         limit=args.limit,
         samples_per_shard=args.samples_per_shard,
         frame_stride=args.frame_stride,
+        categories=args.categories,
+        objectron_source=args.objectron_source,
     )
     print(
         f"{args.name}/{args.split}: {manifest['num_written']} samples written, "

@@ -7,8 +7,9 @@ On-disk layouts (both are read)::
     <ROOT>/lists/<cat>_imagenet_{train,val}.txt                    (split lists)
 
 Each ``.npz`` holds ``annotations``: an object array of per-object dicts with ``azimuth``,
-``elevation``, ``theta`` (radians), ``distance``, ``focal``, ``viewport``, ``px``, ``py``,
-``bbox`` (x1, y1, x2, y2), ``class``, ``cad_index``, ``object_status`` (``status_good`` /
+``elevation``, ``theta`` (radians), ``distance``, ``focal`` (optional, 1 if absent),
+``viewport``, ``px``, ``py``, ``bbox`` (x1, y1, x2, y2), ``class``, ``cad_index``,
+``object_status`` (``status_good`` /
 ``status_partially`` / ``status_barely`` / ``status_bad``), ``ignore``, ``height``, ``width``.
 Objects kept: those with ``distance > 0``, ``ignore == 0`` (where the field is present; the
 release's own preprocessing skips ``ignore > 0`` and ``distance <= 0``) and a status other than
@@ -154,7 +155,7 @@ class ImageNet3DAdapter:
                 cam = viewpoint_to_opencv(
                     *(float(_get(obj, n)) for n in _ANGLES),
                     float(_get(obj, "distance")),
-                    float(_get(obj, "focal")),
+                    float(obj.get("focal", 1.0)),  # the release's proj2d uses viewport only
                     float(_get(obj, "viewport")),
                     float(_get(obj, "px")),
                     float(_get(obj, "py")),
