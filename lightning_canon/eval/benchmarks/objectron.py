@@ -25,6 +25,10 @@ frame is fitted to the annotation itself (``point_2d * (W, H)`` against the Open
 ARKit's sensor orientation (as a camera roll applied to ``R`` and ``t``); the fit's residual is
 kept in ``extra["k_fit_px"]`` and entries above 1 px are reported as faults. The box is the
 projected 3D box, clipped to the frame.
+
+Objects kept: every annotated object of every ``frame_stride``-th annotated frame. The paper
+scores instead OrientAnything V2's Objectron test crops (:mod:`.objectron_oa2`,
+``python -m data_prep.benchmarks objectron --objectron-source oa2``).
 """
 
 from __future__ import annotations
