@@ -1,21 +1,32 @@
-"""REAL275 (NOCS real test set): ground-truth pickles -> OpenCV object-to-camera poses.
+"""REAL275 (NOCS real test set): NOCS ground truth -> OpenCV object-to-camera poses.
 
-On-disk layout (``ROOT`` holds the NOCS downloads)::
+On-disk layout (``ROOT`` = the NOCS ``data`` folder, as the NOCS release unpacks)::
 
-    gts/real_test/results_real_test_scene_<s>_<iiii>.pkl   ground truth per image (gts.zip)
+    gts/real_test/results_real_test_scene_<s>_<iiii>.pkl   ground-truth poses (gts.zip)
     real/test/scene_<s>/<iiii>_color.png                   RGB, 640 x 480
     real/test/scene_<s>/<iiii>_mask.png                    instance ids (255 = background)
+    real/test/scene_<s>/<iiii>_meta.txt                    "<instance id> <class id> <model>"
+    obj_models/real_test/<model>.txt                       the model's box extents (3 numbers)
 
-Each pickle is a dict with ``image_path`` (e.g. ``data/real/test/scene_1/0000``),
-``gt_class_ids`` (N,) in 1..6 = bottle, bowl, camera, can, laptop, mug, ``gt_bboxes`` (N, 4) as
-``(y1, x1, y2, x2)``, ``gt_RTs`` (N, 4, 4) and ``gt_scales`` (N, 3). ``gt_RTs`` maps NOCS
-coordinates to the camera (OpenCV: projected straight with ``K``) and carries the object's scale
-in its rotation block: ``RT[:3, :3] = s R``, so ``s = cbrt(det RT[:3, :3])`` and
-``R = RT[:3, :3] / s``; the 3D box corners are ``+-gt_scales / 2`` in NOCS units, i.e.
-``s * (+-gt_scales / 2)`` in the metric object frame stored here. The real camera is fixed:
-``fx = 591.0125, fy = 590.16, cx = 322.525, cy = 244.11`` (OpenCV, pixel centres on integers;
-``+0.5`` here). The box is the mask box of the instance whose mask box best matches
-``gt_bboxes`` (the box itself where no mask matches).
+The ground-truth pickle of an image is a dict holding ``gt_RTs`` (N, 4, 4), optionally
+``handle_visibility`` (N,) and ``image_path`` (e.g. ``data/real/test/scene_1/0000``). It carries
+no class ids or sizes: those come from the image's files, in the order NOCS builds them. The
+instances are the ids of the mask (read from its third channel), sorted ascending, without 255,
+keeping those that ``_meta.txt`` lists with a class id other than 0 (the background class);
+``gt_RTs[k]`` is the pose of the ``k``-th such instance. Class ids are 1..6 = bottle, bowl,
+camera, can, laptop, mug. An instance's NOCS box extents are its model's ``.txt`` extents
+divided by their norm (a box of diagonal 1).
+
+``gt_RTs`` maps NOCS coordinates (centred, ``coord - 0.5``) to the OpenCV camera in metres and
+carries the object's scale in its rotation block, ``RT[:3, :3] = s R``: so ``s = cbrt(det
+RT[:3, :3])``, ``R = RT[:3, :3] / s`` (the decomposition NOCS's evaluation uses). The stored
+points are the box corners ``s * (+-extents / 2)`` in the metric object frame. The camera is
+fixed: ``fx = 591.0125, fy = 590.16775, cx = 322.525, cy = 244.11084`` with pixel centres on
+integers (``+0.5`` here).
+
+Symmetry follows NOCS's evaluation: bottle, bowl and can are symmetric about the object's y
+axis (class 0); a mug is too where its ``handle_visibility`` is 0 (absent means visible, as in
+NOCS); every other object is asymmetric (class 1). The object frame's +y axis is its up axis.
 
 Security: the ground truth is only distributed as Python pickles, and unpickling can execute
 code from the file. They are read only here, in the offline converter, so converting requires
@@ -37,14 +48,24 @@ from lightning_canon.eval.benchmarks.common import (
     box_corners,
     box_from_mask,
 )
-from lightning_canon.eval.symmetry import symmetry_of
 
-__all__ = ["CLASS_NAMES", "K_REAL", "NAME", "Real275Adapter", "remove_scale"]
+__all__ = [
+    "CLASS_NAMES",
+    "K_REAL",
+    "NAME",
+    "Real275Adapter",
+    "nocs_instances",
+    "read_meta",
+    "remove_scale",
+]
 
 NAME = "real275"
 CLASS_NAMES = ("BG", "bottle", "bowl", "camera", "can", "laptop", "mug")
-# Fixed intrinsics of the REAL275 camera, OpenCV convention, shifted to pixel centres at +0.5.
-K_REAL = np.array([[591.0125, 0.0, 322.525 + 0.5], [0.0, 590.16, 244.11 + 0.5], [0.0, 0.0, 1.0]])
+SYMMETRIC_ABOUT_Y = ("bottle", "bowl", "can")
+BACKGROUND_ID = 255
+# Intrinsics of the REAL275 camera (NOCS detect_eval), shifted to pixel centres at +0.5.
+FX, FY, CX, CY = 591.0125, 590.16775, 322.525, 244.11084
+K_REAL = np.array([[FX, 0.0, CX + 0.5], [0.0, FY, CY + 0.5], [0.0, 0.0, 1.0]])
 
 
 def remove_scale(RT: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
@@ -56,46 +77,80 @@ def remove_scale(RT: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     return RT[:3, :3] / s, RT[:3, 3].copy(), s
 
 
-def _iou(a: np.ndarray, b: np.ndarray) -> float:
-    w = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    h = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = w * h
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
+def read_meta(path: Path) -> dict[int, tuple[int, str]]:
+    """``<iiii>_meta.txt`` -> ``{instance id: (class id, model name)}``.
+
+    Raises:
+        EntryFault: ``missing_meta`` / ``unreadable_meta``.
+    """
+    try:
+        lines = Path(path).read_text().splitlines()
+    except OSError as err:
+        raise EntryFault("missing_meta", f"{path}: {err}") from err
+    out: dict[int, tuple[int, str]] = {}
+    for line in lines:
+        words = line.split()
+        if not words:
+            continue
+        try:
+            out[int(words[0])] = (int(words[1]), words[2] if len(words) > 2 else "")
+        except (ValueError, IndexError) as err:
+            raise EntryFault("unreadable_meta", f"{path}: line {line!r}") from err
+    return out
+
+
+def nocs_instances(instance_map: np.ndarray, meta: dict[int, tuple[int, str]]) -> list[int]:
+    """Instance ids in NOCS's ground-truth order: mask ids ascending, without the background
+    (255), kept where ``meta`` gives them a class other than 0.
+
+    Args:
+        instance_map: (H, W) integer instance ids.
+        meta: :func:`read_meta` of the image.
+    """
+    ids = [int(v) for v in np.unique(instance_map) if int(v) != BACKGROUND_ID]
+    return [i for i in ids if i in meta and meta[i][0] != 0]
 
 
 class Real275Adapter:
     """REAL275 test images (one record per ground-truth object)."""
 
     name = NAME
+    symmetry_per_object = True  # NOCS's rule per object (mug: handle_visibility)
 
     def entries(self, root: Path, split: str) -> list[str]:
-        """Pickle paths relative to ``root`` (``gts/real_<split>/*.pkl``)."""
+        """Pickle paths relative to ``root`` (``gts/real_<split>/results_real_<split>_*.pkl``)."""
         root = Path(root)
         folder = root / "gts" / f"real_{split}"
-        found = sorted(folder.glob("results_real_*.pkl"))
+        found = sorted(folder.glob(f"results_real_{split}_*.pkl"))
         if not found:
             raise FileNotFoundError(f"no REAL275 ground-truth pickles in {folder}")
         return [str(p.relative_to(root)) for p in found]
 
-    def _image_prefix(self, root: Path, gt: dict[str, Any], entry: str) -> Path:
+    def _image_prefix(self, root: Path, gt: dict[str, Any], entry: str, split: str) -> Path:
         rel = str(gt.get("image_path", "")).replace("\\", "/")
         candidates = []
         if rel:
             parts = Path(rel).parts
-            for i in range(len(parts)):
-                candidates.append(root.joinpath(*parts[i:]))
-        name = Path(entry).stem  # results_real_test_scene_<s>_<iiii>
-        tokens = name.split("_")
+            candidates += [root.joinpath(*parts[i:]) for i in range(len(parts))]
+        tokens = Path(entry).stem.split("_")  # results_real_test_scene_<s>_<iiii>
         if len(tokens) >= 3:
-            candidates.append(root / "real" / "test" / f"scene_{tokens[-2]}" / tokens[-1])
+            candidates.append(root / "real" / split / f"scene_{tokens[-2]}" / tokens[-1])
         for prefix in candidates:
             if Path(f"{prefix}_color.png").is_file():
                 return prefix
-        raise EntryFault("missing_image", f"no _color.png for {rel or name}")
+        raise EntryFault("missing_image", f"no _color.png for {rel or entry}")
+
+    @staticmethod
+    def _extents(root: Path, split: str, model: str) -> np.ndarray | None:
+        path = root / "obj_models" / f"real_{split}" / f"{model}.txt"
+        if not model or not path.is_file():
+            return None
+        ext = np.loadtxt(path, dtype=np.float64).reshape(-1)[:3]
+        norm = np.linalg.norm(ext)
+        return ext / norm if ext.size == 3 and norm > 0 else None
 
     def load(self, root: Path, entry: str, split: str) -> list[EvalRecord | EntryFault]:
-        """Records of one image."""
+        """Records of one image, in the order of its ``gt_RTs``."""
         import cv2
 
         root = Path(root)
@@ -106,46 +161,39 @@ class Real275Adapter:
                 gt = pickle.load(f)  # noqa: S301
         except Exception as err:  # truncated or foreign files raise many types
             raise EntryFault("unreadable_annotation", f"{path}: {err}") from err
-        if not isinstance(gt, dict) or not {"gt_RTs", "gt_class_ids", "gt_scales"} <= set(gt):
-            raise EntryFault("unreadable_annotation", f"{path}: missing gt_* keys")
-        prefix = self._image_prefix(root, gt, entry)
-        inst = cv2.imread(f"{prefix}_mask.png", cv2.IMREAD_UNCHANGED)
-        if inst is not None and inst.ndim == 3:
-            inst = inst[..., 2]  # NOCS masks are stored 3-channel; ids are equal in all
-        mask_boxes: dict[int, np.ndarray] = {}
-        if inst is not None:
-            for v in np.unique(inst):
-                if int(v) != 255:
-                    mask_boxes[int(v)] = box_from_mask(inst == v)
-
-        class_ids = np.asarray(gt["gt_class_ids"]).reshape(-1)
+        if not isinstance(gt, dict) or "gt_RTs" not in gt:
+            raise EntryFault("unreadable_annotation", f"{path}: no gt_RTs")
         RTs = np.asarray(gt["gt_RTs"], dtype=np.float64).reshape(-1, 4, 4)
-        scales = np.asarray(gt["gt_scales"], dtype=np.float64).reshape(-1, 3)
-        bboxes = np.asarray(gt.get("gt_bboxes", np.zeros((0, 4))), dtype=np.float64).reshape(-1, 4)
-        if not len(class_ids) == len(RTs) == len(scales):
-            raise EntryFault("unreadable_annotation", f"{path}: gt_* lengths differ")
+        handle = gt.get("handle_visibility")
+        handle = np.ones(len(RTs), np.int64) if handle is None else np.asarray(handle).reshape(-1)
+        prefix = self._image_prefix(root, gt, entry, split)
+        meta = read_meta(Path(f"{prefix}_meta.txt"))
+        inst = cv2.imread(f"{prefix}_mask.png", cv2.IMREAD_UNCHANGED)
+        if inst is None:
+            raise EntryFault("missing_mask", f"{prefix}_mask.png")
+        inst = inst[..., 2] if inst.ndim == 3 else inst  # NOCS reads the third (BGR: red) channel
+        order = nocs_instances(inst, meta)
+        if not len(order) == len(RTs) == len(handle):
+            raise EntryFault(
+                "instance_mismatch",
+                f"{path}: {len(RTs)} gt_RTs, {len(handle)} handle_visibility, "
+                f"{len(order)} annotated instances in the mask",
+            )
         out: list[EvalRecord | EntryFault] = []
-        for k in range(len(class_ids)):
+        for k, inst_id in enumerate(order):
+            class_id, model = meta[inst_id]
             try:
-                cid = int(class_ids[k])
-                if not 1 <= cid < len(CLASS_NAMES):
-                    raise EntryFault("bad_class", f"class id {cid}")
+                if not 1 <= class_id < len(CLASS_NAMES):
+                    raise EntryFault("bad_class", f"instance {inst_id}: class id {class_id}")
                 R, t, s = remove_scale(RTs[k])
-                mask = None
-                box = None
-                if k < len(bboxes):
-                    y1, x1, y2, x2 = bboxes[k]
-                    box = np.array([x1, y1, x2, y2], dtype=np.float64)
-                    best = max(mask_boxes, key=lambda v: _iou(mask_boxes[v], box), default=None)
-                    if best is not None and _iou(mask_boxes[best], box) > 0.5:
-                        box = mask_boxes[best]
-                        mask = np.where(inst == best, 255, 0).astype(np.uint8)
-                if box is None:
-                    raise EntryFault("bad_box", "no gt_bboxes entry")
+                mask = inst == inst_id
+                box = box_from_mask(mask)
             except EntryFault as fault:
                 out.append(fault)
                 continue
-            category = CLASS_NAMES[cid]
+            category = CLASS_NAMES[class_id]
+            symmetric = category in SYMMETRIC_ABOUT_Y or (category == "mug" and handle[k] == 0)
+            extents = self._extents(root, split, model)
             out.append(
                 EvalRecord(
                     key=f"{Path(entry).stem}_{k:02d}",
@@ -156,11 +204,16 @@ class Real275Adapter:
                     K=K_REAL.copy(),
                     R_gt=R,
                     t_gt=t,
-                    symmetry=symmetry_of(category, default=1),
+                    symmetry=0 if symmetric else 1,
                     image_path=Path(f"{prefix}_color.png"),
-                    mask=mask,
-                    points=box_corners(s * scales[k]),
-                    extra={"nocs_scale": s},
+                    mask=mask.astype(np.uint8) * 255,
+                    points=None if extents is None else box_corners(s * extents),
+                    extra={
+                        "nocs_scale": s,
+                        "instance_id": inst_id,
+                        "model": model,
+                        "handle_visibility": int(handle[k]),
+                    },
                 )
             )
         return out
