@@ -13,7 +13,9 @@ imagenet3d, real275, omni6dpose, objectron). Every annotated object becomes one 
 file, no viewpoint, empty mask, ...) is skipped and reported; the run goes on. ``--limit N``
 stops after ``N`` written samples. ``OUT/manifest.json`` (written last) records the benchmark,
 split, options, shards, counts per category, the skipped entries with their reason, and the
-categories missing from the packaged symmetry table (evaluated as asymmetric, class 1).
+categories missing from the packaged symmetry table (evaluated as asymmetric, class 1; none for
+REAL275 and Omni6DPose, whose adapters take each object's symmetry from the benchmark's own
+labels).
 
 REAL275 pickles and ImageNet3D's pickled ``.npz`` records are unpickled by their adapters, so
 converting those benchmarks requires trusting the downloaded files; the shards written here
@@ -128,7 +130,11 @@ def convert(
         "num_skipped": len(skipped),
         "skipped_by_reason": dict(Counter(s["reason"] for s in skipped)),
         "categories": dict(sorted(categories.items())),
-        "categories_without_symmetry_label": sorted(c for c in categories if c not in table),
+        "categories_without_symmetry_label": (
+            []
+            if getattr(adapter, "symmetry_per_object", False)
+            else sorted(c for c in categories if c not in table)
+        ),
         "shards": shards,
         "skipped": skipped,
         "schema_version": schema.SCHEMA_VERSION,

@@ -11,9 +11,7 @@ adapter's convention, not a copy of it. Each writer also plants one broken entry
 
 from __future__ import annotations
 
-import json
 import math
-import pickle
 import struct
 import zlib
 from dataclasses import dataclass
@@ -288,57 +286,25 @@ def write_imagenet3d(root: Path, seed: int = 2) -> dict[str, Truth]:
     return truths
 
 
-# ------------------------------------------------------------------ REAL275
+# ------------------------------------------------------------------ REAL275 / Omni6DPose
+# Written from the owners' code in their own files (fixtures_real275.py, fixtures_omni6dpose.py).
 
-K_NOCS = np.array([[591.0125, 0, 322.525], [0, 590.16, 244.11], [0, 0, 1]])  # OpenCV indices
+
+def _sibling(name: str):
+    import importlib.util
+    import sys
+
+    if name not in sys.modules:  # --import-mode=importlib: load by path, not as a package
+        spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name(f"{name}.py"))
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+    return sys.modules[name]
 
 
 def write_real275(root: Path, seed: int = 3) -> dict[str, Truth]:
-    """``gts/real_test`` pickles + ``real/test/scene_1`` images and instance masks; one pickle
-    points at a missing image."""
-    rng = np.random.default_rng(seed)
-    scene = root / "real" / "test" / "scene_1"
-    scene.mkdir(parents=True, exist_ok=True)
-    gts = root / "gts" / "real_test"
-    gts.mkdir(parents=True, exist_ok=True)
-    R = Rotation.random(random_state=seed).as_matrix()
-    s, t = 0.25, np.array([0.02, -0.01, 0.7])
-    nocs_size = np.array([0.5, 0.8, 0.5])  # normalised box extents (diagonal ~1)
-    corners_nocs = (
-        np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float64)
-        * nocs_size
-        / 2
-    )
-    uv_idx = _project_cv(corners_nocs * s, K_NOCS, R, t)  # pixel-index coordinates
-    uv = uv_idx + 0.5
-    inst = np.full((480, 640), 255, np.uint8)
-    hull = cv2.convexHull(np.round(uv_idx).astype(np.int32))
-    cv2.fillConvexPoly(inst, hull, 1)
-    ys, xs = np.nonzero(inst == 1)
-    bbox = np.array([ys.min(), xs.min(), ys.max() + 1, xs.max() + 1], np.int32)
-    cv2.imwrite(str(scene / "0000_mask.png"), np.repeat(inst[..., None], 3, axis=2))
-    _noise_image(scene / "0000_color.png", rng, 640, 480)
-    RT = np.eye(4)
-    RT[:3, :3], RT[:3, 3] = s * R, t
-    gt = {
-        "image_path": "data/real/test/scene_1/0000",
-        "gt_class_ids": np.array([6], np.int32),
-        "gt_bboxes": bbox[None],
-        "gt_RTs": RT[None],
-        "gt_scales": nocs_size[None],
-        "gt_handle_visibility": np.array([1]),
-    }
-    with open(gts / "results_real_test_scene_1_0000.pkl", "wb") as f:
-        pickle.dump(gt, f)
-    with open(gts / "results_real_test_scene_1_0001.pkl", "wb") as f:
-        pickle.dump(dict(gt, image_path="data/real/test/scene_1/0001"), f)
-    box = np.array([bbox[1], bbox[0], bbox[3], bbox[2]], np.float64)
-    K = K_NOCS + np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])
-    return {
-        "results_real_test_scene_1_0000_00": Truth(
-            points=corners_nocs * s, uv=uv, R=R, K=K, box=box, extra={"scale": s}
-        )
-    }
+    """See ``fixtures_real275.write_real275``."""
+    return _sibling("fixtures_real275").write_real275(root, seed)
 
 
 # ------------------------------------------------------------------ Omni6DPose
@@ -390,95 +356,8 @@ def write_exr(path: Path, plane: np.ndarray, zip_compression: bool = False) -> N
 
 
 def write_omni6dpose(root: Path, seed: int = 4) -> dict[str, Truth]:
-    """ROPE frames ``<scene>/<frame>_{color.png,mask.exr,meta.json}`` (NONE- and
-    ZIP-compressed masks), one invalid object, and one frame whose meta.json is corrupt."""
-    rng = np.random.default_rng(seed)
-    truths: dict[str, Truth] = {}
-    fx, fy, cx, cy = 300.0, 310.0, 159.3, 121.7  # OpenCV pixel-index convention
-    K = np.array([[fx, 0, cx + 0.5], [0, fy, cy + 0.5], [0, 0, 1.0]])
-    for frame, zipped in (("000000", False), ("000001", True)):
-        scene = root / "scene_0001"
-        scene.mkdir(parents=True, exist_ok=True)
-        rot = Rotation.random(random_state=seed + int(frame))
-        x, y, z, w = rot.as_quat()  # scipy: scalar last
-        R = rot.as_matrix()
-        t = np.array([0.01, 0.02, 0.6])
-        side = np.array([0.12, 0.2, 0.08])
-        corners = (
-            np.array([[a, b, c] for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)], np.float64)
-            * side
-            / 2
-        )
-        uv = _project_cv(corners, K, R, t)
-        mask = np.zeros((H_IMG, W_IMG), np.float32)
-        hull = cv2.convexHull(np.round(uv - 0.5).astype(np.int32))
-        cv2.fillConvexPoly(mask, hull, 3.0)
-        write_exr(scene / f"{frame}_mask.exr", mask, zip_compression=zipped)
-        _noise_image(scene / f"{frame}_color.png", rng)
-        obj_meta = {
-            "oid": "omniobject3d-mug_001",
-            "class_name": "mug",
-            "class_label": 7,
-            "instance_path": "",
-            "scale": [1.0, 1.0, 1.0],
-            "is_background": False,
-            "bbox_side_len": side.tolist(),
-        }
-        meta = {
-            "objects": {
-                "3_mug_001": {
-                    "meta": obj_meta,
-                    "quaternion_wxyz": [w, x, y, z],
-                    "translation": t.tolist(),
-                    "is_valid": True,
-                    "id": 1,
-                    "material": [],
-                    "world_quaternion_wxyz": [1, 0, 0, 0],
-                    "world_translation": [0, 0, 0],
-                },
-                "5_box_002": {
-                    "meta": dict(obj_meta, oid="x", class_name="box"),
-                    "quaternion_wxyz": [1, 0, 0, 0],
-                    "translation": [0, 0, 1],
-                    "is_valid": False,
-                    "id": 2,
-                    "material": [],
-                    "world_quaternion_wxyz": [1, 0, 0, 0],
-                    "world_translation": [0, 0, 0],
-                },
-            },
-            "camera": {
-                "quaternion": [1, 0, 0, 0],
-                "translation": [0, 0, 0],
-                "intrinsics": {
-                    "fx": fx,
-                    "fy": fy,
-                    "cx": cx,
-                    "cy": cy,
-                    "width": W_IMG,
-                    "height": H_IMG,
-                },
-                "scene_obj_path": "",
-                "background_image_path": "",
-                "background_depth_path": "",
-                "distances": [],
-                "kind": "real",
-            },
-            "scene_dataset": "rope",
-            "env_param": {},
-            "face_up": True,
-            "concentrated": False,
-            "comments": "",
-            "runtime_seed": 0,
-            "baseline_dis": 0,
-            "emitter_dist_l": 0,
-        }
-        (scene / f"{frame}_meta.json").write_text(json.dumps(meta))
-        truths[f"scene_0001/{frame}_3_mug_001"] = Truth(
-            points=corners, uv=uv, R=R, K=K, extra={"quaternion_wxyz": [w, x, y, z]}
-        )
-    (root / "scene_0001" / "000002_meta.json").write_text("{not json")
-    return truths
+    """See ``fixtures_omni6dpose.write_omni6dpose``."""
+    return _sibling("fixtures_omni6dpose").write_omni6dpose(root, seed)
 
 
 # ------------------------------------------------------------------ Objectron (protobuf wire)

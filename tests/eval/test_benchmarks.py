@@ -154,7 +154,7 @@ def test_real275_scale_removal(fixture_roots) -> None:
         rec = records[key]
         assert np.allclose(rec.R_gt, truth.R, atol=1e-9)
         assert rec.extra["nocs_scale"] == pytest.approx(truth.extra["scale"])
-        assert rec.mask is not None and rec.category == "mug"
+        assert rec.mask is not None and rec.category == truth.extra["category"]
 
 
 def test_omni6dpose_quaternion_order(fixture_roots) -> None:
