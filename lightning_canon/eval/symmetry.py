@@ -24,8 +24,9 @@ How its rows were derived:
   the synthetic world (car, truck, chair, sofa, mug, airplane, teapot: 1; bottle: 0; bench: 2;
   table: 4) and the aliases the paper's tables use (couch, motorcycle, tv, phone, hairdryer,
   remote). ImageNet3D is covered through its ObjectNet3D categories and the paper's samples
-  only; Omni6DPose's category list is not covered: add rows (or pass ``default=``) before
-  evaluating those.
+  only. Omni6DPose's categories are not listed: its adapter takes each object's own symmetry
+  label from the dataset's object metadata (and the REAL275 adapter applies NOCS's per-object
+  rule, which makes a mug with a hidden handle class 0).
 - Judgement calls: diningtable is 2 (mostly rectangular) while the synthetic ``table`` is
   square (4); cup is 0 (handle-less in Objectron; the prompt treats cylinders as continuous)
   while mug is 1 (handle); suitcase is 2 (front and back alike).
