@@ -276,3 +276,15 @@ def test_broken_entries_are_faults(tmp_path: Path) -> None:
     (tmp_path / "real" / "test" / "scene_1" / "0000_meta.txt").unlink()
     with pytest.raises(EntryFault, match="missing_meta"):
         adapter.load(tmp_path, "gts/real_test/results_real_test_scene_1_0000.pkl", "test")
+
+
+def test_missing_model_extents_leave_the_record_without_points(tmp_path: Path) -> None:
+    fx.write_real275(tmp_path)
+    (tmp_path / "obj_models" / "real_test" / "laptop_air_xin_norm.txt").unlink()
+    (tmp_path / "obj_models" / "real_test" / "can_arizona_tea_norm.txt").write_text("0.1 0.2\n")
+    records = Real275Adapter().load(
+        tmp_path, "gts/real_test/results_real_test_scene_1_0000.pkl", "test"
+    )
+    points = {r.category: r.points for r in records}
+    assert points["laptop"] is None and points["can"] is None
+    assert points["bottle"].shape == (8, 3)

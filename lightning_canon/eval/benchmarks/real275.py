@@ -20,7 +20,8 @@ divided by their norm (a box of diagonal 1).
 ``gt_RTs`` maps NOCS coordinates (centred, ``coord - 0.5``) to the OpenCV camera in metres and
 carries the object's scale in its rotation block, ``RT[:3, :3] = s R``: so ``s = cbrt(det
 RT[:3, :3])``, ``R = RT[:3, :3] / s`` (the decomposition NOCS's evaluation uses). The stored
-points are the box corners ``s * (+-extents / 2)`` in the metric object frame. The camera is
+points are the box corners ``s * (+-extents / 2)`` in the metric object frame (none where the
+model's ``.txt`` is missing or does not hold 3 numbers). The camera is
 fixed: ``fx = 591.0125, fy = 590.16775, cx = 322.525, cy = 244.11084`` with pixel centres on
 integers (``+0.5`` here).
 
@@ -145,9 +146,12 @@ class Real275Adapter:
         path = root / "obj_models" / f"real_{split}" / f"{model}.txt"
         if not model or not path.is_file():
             return None
-        ext = np.loadtxt(path, dtype=np.float64).reshape(-1)[:3]
+        try:
+            ext = np.loadtxt(path, dtype=np.float64).reshape(-1)
+        except ValueError:
+            return None
         norm = np.linalg.norm(ext)
-        return ext / norm if ext.size == 3 and norm > 0 else None
+        return ext / norm if ext.size == 3 and np.isfinite(norm) and norm > 0 else None
 
     def load(self, root: Path, entry: str, split: str) -> list[EvalRecord | EntryFault]:
         """Records of one image, in the order of its ``gt_RTs``."""
