@@ -38,6 +38,7 @@ __all__ = [
     "summarize",
     "symmetric_rotation_error_deg",
     "up_axis_error_deg",
+    "view_agreement",
 ]
 
 SYMMETRY_CLASSES = (0, 1, 2, 4)
@@ -245,6 +246,54 @@ def frame_agreement(
         others = torch.arange(n) != medoid  # the medoid agrees with itself: not counted
         out[cat] = float((pair[medoid][others] <= threshold_deg).double().mean())
     return out
+
+
+def view_agreement(
+    R_cam_cube: Tensor, R_cam_seq: Tensor, ok: Tensor, threshold_deg: float = 30.0
+) -> Tensor:
+    """Whether the views of one sequence give it one frame: label-free, no object frame needed.
+
+    Each view's single-view pose ``R_cam_cube`` is moved into the sequence frame through its
+    SfM camera, ``R_seq_cube = R_cam_seq^T R_cam_cube``; a network whose frame is tied to the
+    object gives every view of a sequence the same ``R_seq_cube``. Per sequence, the reference
+    is the medoid of its posed views (least median geodesic distance to the others); the
+    agreement is the fraction of its other ``V - 1`` views whose frame is within
+    ``threshold_deg`` of it, a view without a pose counting as disagreeing (a sequence with
+    no posed view scores 0). Plain geodesic distance: the symmetry axis of a category is not
+    known in the network's frame, so views of a symmetric object may disagree by a symmetry.
+    Chance for random frames is about 0.01 at 30 deg.
+
+    Args:
+        R_cam_cube: (G, V, 3, 3) single-view poses, ``V >= 2``.
+        R_cam_seq: (G, V, 3, 3) the views' SfM cameras (sequence to camera).
+        ok: (G, V) bool, the views with a pose.
+        threshold_deg: agreement threshold.
+
+    Returns:
+        (G,) agreement in [0, 1] per sequence.
+    """
+    _check_rotations(R_cam_cube, "R_cam_cube")
+    _check_rotations(R_cam_seq, "R_cam_seq")
+    if R_cam_cube.ndim != 4 or R_cam_seq.shape != R_cam_cube.shape:
+        raise ValueError(
+            f"R_cam_cube and R_cam_seq must both be (G, V, 3, 3), got "
+            f"{tuple(R_cam_cube.shape)} and {tuple(R_cam_seq.shape)}"
+        )
+    G, V = R_cam_cube.shape[:2]
+    ok = torch.as_tensor(ok, dtype=torch.bool).reshape(G, V)
+    if V < 2:
+        raise ValueError(f"view agreement needs at least 2 views per sequence, got {V}")
+    F = R_cam_seq.double().transpose(-1, -2) @ R_cam_cube.double()  # (G, V, 3, 3) R_seq_cube
+    pair = geodesic_deg(F[:, :, None].expand(G, V, V, 3, 3), F[:, None].expand(G, V, V, 3, 3))
+    both = ok[:, :, None] & ok[:, None, :]
+    # Median over the other posed views; views without a pose never become the medoid.
+    spread = torch.where(both, pair, torch.full_like(pair, float("nan"))).nanmedian(dim=2).values
+    spread = torch.where(ok, spread.nan_to_num(0.0), torch.full_like(spread, float("inf")))
+    medoid = spread.argmin(dim=1)  # (G,)
+    rows = torch.arange(G)
+    agree = both[rows, medoid] & (pair[rows, medoid] <= threshold_deg)
+    agree[rows, medoid] = False  # the medoid agrees with itself: not counted
+    return agree.double().sum(dim=1) / (V - 1)
 
 
 def summarize(

@@ -16,6 +16,7 @@ from lightning_canon.eval.metrics import (
     summarize,
     symmetric_rotation_error_deg,
     up_axis_error_deg,
+    view_agreement,
 )
 from lightning_canon.eval.symmetry import load_symmetry_table, normalize_category, symmetry_of
 from lightning_canon.geometry.rotations import random_rotation, rotation_x, rotation_y, rotation_z
@@ -193,3 +194,33 @@ def test_frame_agreement_counts_sequences_near_the_category_medoid():
     assert frame_agreement(frames[:1], ["solo"], [1]) == {}
     with pytest.raises(ValueError, match="categories"):
         frame_agreement(frames, cats[:3], [1] * 14)
+
+
+def test_view_agreement_needs_only_the_sfm_cameras():
+    # Two sequences of 5 views, each in its own arbitrary sequence frame (no object frame).
+    # A network tied to the object predicts R_cam_cube = R_cam_seq R_seq_cube for a fixed
+    # per-sequence R_seq_cube; views that stray or fail do not agree.
+    g = torch.Generator().manual_seed(0)
+    G, V = 2, 5
+    R_cam_seq = random_rotation(G * V, generator=g).double().view(G, V, 3, 3)
+    R_seq_cube = random_rotation(G, generator=g).double()
+    small = rotation_x(torch.tensor(0.1, dtype=torch.float64))  # 5.7 deg of noise
+    R_cam_cube = R_cam_seq @ R_seq_cube[:, None] @ small
+    ok = torch.ones(G, V, dtype=torch.bool)
+    assert view_agreement(R_cam_cube, R_cam_seq, ok).tolist() == pytest.approx([1.0, 1.0])
+    # Sequence 0: one view predicts a random frame; sequence 1: two views have no pose.
+    R_cam_cube[0, 4] = random_rotation(1, generator=g).double()[0]
+    ok[1, :2] = False
+    assert view_agreement(R_cam_cube, R_cam_seq, ok).tolist() == pytest.approx([3 / 4, 2 / 4])
+    # The same poses seen without the cameras (R_cam_seq = I) do not agree: it is the SfM
+    # cameras that carry the views into one frame.
+    eye = torch.eye(3, dtype=torch.float64).expand(G, V, 3, 3)
+    assert view_agreement(R_cam_cube, eye, torch.ones(G, V, dtype=torch.bool)).max() < 0.5
+    # No posed view at all scores 0; random single-view frames are near chance.
+    none = torch.zeros(G, V, dtype=torch.bool)
+    assert view_agreement(R_cam_cube, R_cam_seq, none).tolist() == [0.0, 0.0]
+    rand = random_rotation(400 * 4, generator=g).double().view(400, 4, 3, 3)
+    eye = torch.eye(3, dtype=torch.float64).expand(400, 4, 3, 3)
+    assert view_agreement(rand, eye, torch.ones(400, 4)).mean() < 0.1
+    with pytest.raises(ValueError, match="at least 2 views"):
+        view_agreement(R_cam_cube[:, :1], R_cam_seq[:, :1], ok[:, :1])
