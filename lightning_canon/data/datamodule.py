@@ -5,6 +5,12 @@ and augmented in the dataloader workers, no ground truth (``gt.json`` is never d
 batches: all stored views of each group (or ``views`` stratified ones), deterministic crops with
 ``crop_padding``, no augmentation, plus ``R_cam_obj`` and ``symmetry`` from ``gt.json``.
 
+Validation reads up to three named sets (:attr:`SequenceGroupDataModule.val_loader_names`):
+``mapping`` (labelled samples that fit the per-category convention mapping), ``val`` (labelled
+samples scored after mapping: ``val/acc30``) and ``frames`` (multi-view sequences read *without*
+ground truth, e.g. uCO3D, for the label-free view agreement). Each is optional; a set whose
+shards carry no ``gt.json`` belongs in ``frames``, where nothing asks for it.
+
 Two values cross into the workers through shared memory created in ``__init__`` (so before any
 worker starts): the global step (:meth:`SequenceGroupDataModule.set_global_step`, read by the
 geometric-augmentation schedule) and the count of skipped corrupt samples
@@ -160,6 +166,9 @@ class SequenceGroupDataModule(L.LightningDataModule):
         val_shards: validation shards (evaluation batches with ground truth), or None.
         mapping_shards: training-split shards read *with* ground truth, to fit the convention
             mapping during validation, or None.
+        frames_shards: multi-view sequence shards read *without* ground truth (unlabelled
+            sequences such as uCO3D's val subset), for the label-free view agreement during
+            validation, or None.
         heldout_shards: held-out shards for ``test``, or None.
         views_per_group: K, views per training group.
         groups_per_batch: B, groups per batch (training and evaluation).
@@ -173,7 +182,9 @@ class SequenceGroupDataModule(L.LightningDataModule):
         photometric_aug: colour jitter, grayscale and blur on training crops.
         pca_alignment: keep the PCA-aligned sequence frame; False undoes ``meta.R_seq_src`` on
             cameras and points (the no-PCA ablation).
-        max_eval_groups: read at most this many groups per evaluation loader, or all.
+        max_eval_groups: read at most this many groups per evaluation loader (the first ones), or
+            all.
+        max_frames_groups: the same for the frames set; None: ``max_eval_groups``.
         seed: seed of the data streams and augmentation.
         synthetic: keyword arguments of ``data_prep.synthetic.generate_dataset``; when set and
             ``train_shards`` matches nothing, ``prepare_data`` generates the synthetic dataset.
@@ -185,6 +196,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
         val_shards: str | None = None,
         mapping_shards: str | None = None,
         heldout_shards: str | None = None,
+        frames_shards: str | None = None,
         views_per_group: int = 4,
         groups_per_batch: int = 8,
         crop_size: int = 64,
@@ -197,6 +209,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
         photometric_aug: bool = True,
         pca_alignment: bool = True,
         max_eval_groups: int | None = None,
+        max_frames_groups: int | None = None,
         seed: int = 0,
         synthetic: dict[str, Any] | None = None,
     ) -> None:
@@ -216,6 +229,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
         self.val_shards = val_shards
         self.mapping_shards = mapping_shards
         self.heldout_shards = heldout_shards
+        self.frames_shards = frames_shards
         self.views_per_group = views_per_group
         self.groups_per_batch = groups_per_batch
         self.crop_size = crop_size
@@ -228,6 +242,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
         self.photometric_aug = photometric_aug
         self.pca_alignment = pca_alignment
         self.max_eval_groups = max_eval_groups
+        self.max_frames_groups = max_frames_groups
         self.seed = seed
         self.synthetic = synthetic
         # Shared with the workers; must exist before any DataLoader starts its workers.
@@ -286,15 +301,16 @@ class SequenceGroupDataModule(L.LightningDataModule):
     def setup(self, stage: str | None = None) -> None:
         """Resolve the shard patterns the stage needs; a missing or empty one is an error here."""
         wanted = {
-            "fit": ["train", "val", "mapping"],
-            "validate": ["val", "mapping"],
+            "fit": ["train", "val", "mapping", "frames"],
+            "validate": ["val", "mapping", "frames"],
             "test": ["heldout"],
             "predict": ["heldout"],
-        }.get(stage or "", ["train", "val", "mapping", "heldout"])
+        }.get(stage or "", ["train", "val", "mapping", "frames", "heldout"])
         patterns = {
             "train": self.train_shards,
             "val": self.val_shards,
             "mapping": self.mapping_shards,
+            "frames": self.frames_shards,
             "heldout": self.heldout_shards,
         }
         for name in wanted:
@@ -349,7 +365,11 @@ class SequenceGroupDataModule(L.LightningDataModule):
         return self._loader(stream, persistent=True)
 
     def eval_dataloader(
-        self, shards: str, with_ground_truth: bool = True, views: str | int = "all"
+        self,
+        shards: str,
+        with_ground_truth: bool = True,
+        views: str | int = "all",
+        max_groups: int | None = None,
     ) -> DataLoader:
         """One deterministic pass over ``shards`` (a pattern as ``train_shards``), no augmentation.
 
@@ -357,6 +377,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
             shards: brace pattern, glob or comma list.
             with_ground_truth: add ``R_cam_obj`` and ``symmetry`` (from ``gt.json``).
             views: ``"all"`` stored views per group, or ``k`` stratified (middle-of-stratum) views.
+            max_groups: read at most this many groups; None: ``max_eval_groups``.
         """
         transform = EvalTransform(
             self.crop_size,
@@ -371,25 +392,37 @@ class SequenceGroupDataModule(L.LightningDataModule):
             transform,
             self.groups_per_batch,
             with_ground_truth=with_ground_truth,
-            max_groups=self.max_eval_groups,
+            max_groups=self.max_eval_groups if max_groups is None else max_groups,
             seed=self.seed,
             skip_counter=self._skip_counter,
         )
         return self._loader(stream, persistent=False)
 
+    def _val_sets(self) -> dict[str, str | None]:
+        return {
+            "mapping": self.mapping_shards,
+            "val": self.val_shards,
+            "frames": self.frames_shards,
+        }
+
     @property
     def val_loader_names(self) -> list[str]:
-        """Names of :meth:`val_dataloader`'s loaders in order (``dataloader_idx`` -> name)."""
-        return [
-            n
-            for n, s in [("mapping", self.mapping_shards), ("val", self.val_shards)]
-            if s is not None
-        ]
+        """Names of :meth:`val_dataloader`'s loaders in order (``dataloader_idx`` -> name):
+        ``mapping``, ``val``, ``frames``, those configured."""
+        return [name for name, shards in self._val_sets().items() if shards is not None]
 
     def val_dataloader(self) -> list[DataLoader]:
-        """``[mapping loader, val loader]`` (those configured, see :attr:`val_loader_names`)."""
-        shards = {"mapping": self.mapping_shards, "val": self.val_shards}
-        return [self.eval_dataloader(shards[name]) for name in self.val_loader_names]
+        """``[mapping, val, frames]`` loaders (those configured, see :attr:`val_loader_names`);
+        ``frames`` is read without ground truth."""
+        sets = self._val_sets()
+        return [
+            self.eval_dataloader(sets[name])
+            if name != "frames"
+            else self.eval_dataloader(
+                sets[name], with_ground_truth=False, max_groups=self.max_frames_groups
+            )
+            for name in self.val_loader_names
+        ]
 
     def test_dataloader(self) -> DataLoader:
         """Held-out shards, evaluation batches with ground truth."""

@@ -159,11 +159,13 @@ def _gather_objects(items: list[Any]) -> list[Any]:
 class PnPValidation(Callback):
     """Single-view pose accuracy on held-out instances, through a per-category convention mapping.
 
-    Collects the per-view outputs of ``CanonModule.validation_step`` on two loaders: the
-    *mapping* loader (training sequences with their ground truth) fits one mapping ``B_c`` per
-    category with ``R_gt ~ R_pred @ B_c`` (symmetry-aware, robust; failed poses left out); the
-    *evaluation* loader (held-out instances) is scored after mapping with the symmetry-aware
-    geodesic error, failures counting as 180 deg. Logged (identical on every rank):
+    Collects the per-view outputs of ``CanonModule.validation_step`` on up to three loaders:
+    the *mapping* loader (training sequences, or a benchmark's training split, with their
+    ground truth) fits one mapping ``B_c`` per category with ``R_gt ~ R_pred @ B_c``
+    (symmetry-aware, robust; failed poses left out); the *evaluation* loader (held-out
+    instances) is scored after mapping with the symmetry-aware geodesic error, failures counting
+    as 180 deg; the optional *frames* loader (multi-view sequences without ground truth, such as
+    uCO3D) gives the label-free view agreement. Logged (identical on every rank):
 
     - ``val/acc30``, ``val/acc15``, ``val/median_deg`` (all views pooled),
       ``val/category_acc30`` (mean over categories), ``val/acc30/<cat>``, ``val/median_deg/<cat>``;
@@ -175,11 +177,22 @@ class PnPValidation(Callback):
       category's medoid frame (``lightning_canon.eval.metrics.frame_agreement``), averaged
       over categories;
     - ``val/oracle_acc30``: ORACLE, per category the best of the 24 cube rotations chosen ON the
-      evaluation set (the research code's protocol; an upper bound, not a transfer number).
+      evaluation set (the research code's protocol; an upper bound, not a transfer number);
+    - ``val/view_agree30``, ``val/view_agree30/<cat>`` (frames loader only): per sequence, the
+      fraction of its views whose single-view pose, moved into the sequence frame by the view's
+      SfM camera, lies within 30 deg of the sequence's medoid view
+      (``lightning_canon.eval.metrics.view_agreement``), averaged per category, then over
+      categories. It needs no label, but it sees one sequence at a time: whether the sequences
+      of a category share one frame (``val/frame_agree30``) can only be told from their true
+      object frames.
+
+    The pose metrics need an evaluation loader, ``val/frame_agree30`` an evaluation or mapping
+    loader of labelled multi-view groups; each set is optional.
 
     Args:
         mapping_dataloader_idx: index of the mapping loader among the validation loaders.
         eval_dataloader_idx: index of the evaluation loader.
+        frames_dataloader_idx: index of the frames loader, or None (no frames loader).
         per_category: also log per-category numbers.
         oracle: also log the oracle number.
         inlier_deg: inlier threshold of the robust mapping fit.
@@ -190,6 +203,7 @@ class PnPValidation(Callback):
         self,
         mapping_dataloader_idx: int = 0,
         eval_dataloader_idx: int = 1,
+        frames_dataloader_idx: int | None = None,
         per_category: bool = True,
         oracle: bool = True,
         inlier_deg: float = 30.0,
@@ -197,19 +211,23 @@ class PnPValidation(Callback):
     ) -> None:
         self.mapping_dataloader_idx = mapping_dataloader_idx
         self.eval_dataloader_idx = eval_dataloader_idx
+        self.frames_dataloader_idx = frames_dataloader_idx
         self.per_category = per_category
         self.oracle = oracle
         self.inlier_deg = inlier_deg
         self.prefix = prefix
         self._mapping_idx = mapping_dataloader_idx
         self._eval_idx = eval_dataloader_idx
+        self._views_idx = -1 if frames_dataloader_idx is None else frames_dataloader_idx
         self._outputs: dict[int, list[dict[str, Any]]] = {}
         self._frames: dict[int, list[dict[str, Any]]] = {}
+        self._views: list[dict[str, Any]] = []
         self.last_metrics: dict[str, float] = {}
 
     def _reset(self) -> None:
         self._outputs = {}
         self._frames = {}
+        self._views = []
 
     def _resolve_indices(self, trainer: Trainer) -> None:
         """Use the datamodule's loader names (``val_loader_names``) when it declares them."""
@@ -219,10 +237,13 @@ class PnPValidation(Callback):
                 self.mapping_dataloader_idx,
                 self.eval_dataloader_idx,
             )
+            fixed = self.frames_dataloader_idx
+            self._views_idx = -1 if fixed is None else fixed
             return
         names = list(names)
         self._eval_idx = names.index("val") if "val" in names else self.eval_dataloader_idx
         self._mapping_idx = names.index("mapping") if "mapping" in names else -1
+        self._views_idx = names.index("frames") if "frames" in names else -1
 
     def on_validation_epoch_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
         self._resolve_indices(trainer)
@@ -231,10 +252,31 @@ class PnPValidation(Callback):
     def on_test_epoch_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
         # The test loader holds held-out sequences; their own predictions fit the mapping
         # (reported under the test prefix; an optimistic number, like the oracle).
-        self._mapping_idx, self._eval_idx = 0, 0
+        self._mapping_idx, self._eval_idx, self._views_idx = 0, 0, -1
         self._reset()
 
-    def _collect(self, outputs: Any, dataloader_idx: int) -> None:
+    def _collect_views(self, outputs: Any, batch: Any) -> None:
+        """Single-view poses and SfM cameras of a frames batch, grouped (G, V)."""
+        if not isinstance(outputs, dict) or "R_pred" not in outputs or not isinstance(batch, dict):
+            return
+        R_cam_seq = batch.get(schema.BATCH_R)
+        if R_cam_seq is None or R_cam_seq.ndim != 4 or R_cam_seq.shape[1] < 2:
+            return
+        G, V = R_cam_seq.shape[:2]
+        categories = outputs.get(schema.BATCH_CATEGORY, ["all"] * (G * V))
+        self._views.append(
+            {
+                "R_pred": outputs["R_pred"].double().reshape(G, V, 3, 3),
+                "R_cam_seq": R_cam_seq.detach().double().cpu(),
+                "ok": outputs["ok"].bool().reshape(G, V),
+                "category": list(categories[::V]),
+            }
+        )
+
+    def _collect(self, outputs: Any, dataloader_idx: int, batch: Any = None) -> None:
+        if dataloader_idx == self._views_idx:
+            self._collect_views(outputs, batch)
+            return
         if not isinstance(outputs, dict) or "R_pred" not in outputs or "R_gt" not in outputs:
             return
         n = outputs["R_pred"].shape[0]
@@ -266,7 +308,7 @@ class PnPValidation(Callback):
         batch_idx: int,
         dataloader_idx: int = 0,
     ) -> None:
-        self._collect(outputs, dataloader_idx)
+        self._collect(outputs, dataloader_idx, batch)
 
     def on_test_batch_end(
         self,
@@ -308,11 +350,12 @@ class PnPValidation(Callback):
             symmetric_rotation_error_deg,
         )
 
+        p = prefix or self.prefix
+        metrics: dict[str, float] = self._view_metrics(p)
         ev = self._concat(_gather_objects(self._outputs.get(self._eval_idx, [])))
         mp = self._concat(_gather_objects(self._outputs.get(self._mapping_idx, [])))
         if ev is None:
-            return {}
-        p = prefix or self.prefix
+            return metrics
         eye = torch.eye(3, dtype=torch.float64)
 
         def symmetry_table(data: dict[str, Any]) -> dict[str, int]:
@@ -326,7 +369,6 @@ class PnPValidation(Callback):
             return torch.where(data["ok"], err, torch.full_like(err, float("nan")))
 
         mappings: dict[str, Tensor] = {}
-        metrics: dict[str, float] = {}
         if mp is not None and bool(mp["ok"].any()):
             ok = mp["ok"]
             cats = [c for c, o in zip(mp["category"], ok.tolist(), strict=True) if o]
@@ -378,6 +420,26 @@ class PnPValidation(Callback):
                 hits += float((err <= 30.0).double().sum())
                 count += int(sel.sum())
             metrics[f"{p}/oracle_acc30"] = hits / max(1, count)
+        return metrics
+
+    def _view_metrics(self, p: str) -> dict[str, float]:
+        """``<p>/view_agree30`` (and per category) from the frames loader; {} without one."""
+        from lightning_canon.eval.metrics import view_agreement
+
+        rows = _gather_objects(self._views)
+        if not rows:
+            return {}
+        per_group = torch.cat(
+            [view_agreement(r["R_pred"], r["R_cam_seq"], r["ok"]) for r in rows]
+        ).tolist()
+        by_category: dict[str, list[float]] = {}
+        for cat, value in zip([c for r in rows for c in r["category"]], per_group, strict=True):
+            by_category.setdefault(cat, []).append(value)
+        agreement = {c: sum(v) / len(v) for c, v in sorted(by_category.items())}
+        metrics = {f"{p}/view_agree30": sum(agreement.values()) / len(agreement)}
+        if self.per_category:
+            for cat, value in agreement.items():
+                metrics[f"{p}/view_agree30/{cat}"] = value
         return metrics
 
     def _finish(self, pl_module: LightningModule, prefix: str | None = None) -> None:

@@ -97,6 +97,44 @@ def test_validation_loaders_are_evaluation_batches(shard_dir):
     assert ev[schema.BATCH_IMAGE].shape[1] == 2 and schema.BATCH_R_GT not in ev
 
 
+def test_an_unlabelled_frames_set_is_read_without_ground_truth(shard_dir, tmp_path):
+    # uCO3D-like shards: no gt.json member. As the labelled val set every sample would be
+    # skipped; as the frames set each is read whole, and the loaders keep the demo's order.
+    write_shards(
+        tmp_path,
+        "val",
+        shards=1,
+        groups_per_shard=3,
+        V=4,
+        size=64,
+        P=120,
+        edit=lambda sample, s, i: sample.pop("gt.json"),
+    )
+    dm = make_dm(shard_dir, frames_shards=str(tmp_path / "val-*.tar"), max_frames_groups=3)
+    assert dm.val_loader_names == ["mapping", "val", "frames"]
+    frames = dm.val_dataloader()[2]
+    batches = list(frames)
+    assert [b[schema.BATCH_IMAGE].shape[:2] for b in batches] == [(2, 4), (1, 4)]
+    assert not set(batches[0]) & schema.GROUND_TRUTH_BATCH_KEYS
+    capped = make_dm(shard_dir, frames_shards=str(tmp_path / "val-*.tar"), max_eval_groups=1)
+    assert sum(len(b[schema.BATCH_SEQUENCE]) for b in capped.val_dataloader()[2]) == 1
+    capped.max_frames_groups = 2  # its own cap, the other sets keep max_eval_groups
+    mapping, _, frames = capped.val_dataloader()
+    assert [sum(len(b[schema.BATCH_SEQUENCE]) for b in x) for x in (mapping, frames)] == [1, 2]
+    assert dm.skipped == 0
+    labelled = dm.eval_dataloader(str(tmp_path / "val-*.tar"))
+    with pytest.warns(UserWarning, match="gt.json"):
+        assert list(labelled) == []
+    assert dm.skipped == 3
+    # Without a labelled set, validation is the frames set alone.
+    alone = make_dm(
+        shard_dir, val_shards=None, mapping_shards=None, frames_shards=str(tmp_path / "val-*.tar")
+    )
+    assert alone.val_loader_names == ["frames"]
+    with pytest.raises(FileNotFoundError, match="frames_shards"):
+        make_dm(shard_dir, frames_shards=str(tmp_path / "nothing-*.tar"))
+
+
 def test_same_seed_same_batches_with_workers(shard_dir):
     def first_batches(seed):
         dm = make_dm(

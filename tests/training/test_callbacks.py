@@ -113,6 +113,51 @@ def test_pnp_validation_logs_frame_agreement_of_the_mapping_sequences():
     assert cb._frames == {}
 
 
+def test_pnp_validation_scores_an_unlabelled_frames_loader_by_view_agreement():
+    # Loaders named by the datamodule: a benchmark's mapping and val sets (V = 1, labelled) and
+    # a frames set of unlabelled multi-view groups. The frames set gives only view agreement,
+    # and the pose metrics still come from the labelled sets.
+    g = torch.Generator().manual_seed(4)
+    cb = PnPValidation()
+    trainer = SimpleNamespace(
+        datamodule=SimpleNamespace(val_loader_names=["mapping", "val", "frames"]),
+        sanity_checking=False,
+    )
+    cb.on_validation_epoch_start(trainer, None)
+    n = 12
+    for idx in (0, 1):
+        R_gt = random_rotation(n, generator=g).double()
+        ok = torch.ones(n, dtype=torch.bool)
+        cb._collect(_outputs(R_gt, R_gt, ok, ["car"] * n, [1] * n), idx)
+    G, V = 4, 4
+    R_cam_seq = random_rotation(G * V, generator=g).view(G, V, 3, 3)
+    R_seq_cube = random_rotation(G, generator=g)
+    R_pred = (R_cam_seq @ R_seq_cube[:, None]).flatten(0, 1)
+    R_pred[1] = random_rotation(1, generator=g)[0]  # group 0 (a chair): one view strays
+    frames_out = {
+        "R_pred": R_pred,
+        "ok": torch.ones(G * V, dtype=torch.bool),
+        "category": [c for c in ["chair", "mug", "mug", "mug"] for _ in range(V)],
+    }
+    cb.on_validation_batch_end(trainer, None, frames_out, {"R_cam_seq": R_cam_seq}, 0, 2)
+    metrics = cb.compute()
+    assert metrics["val/acc30"] == pytest.approx(1.0) and metrics["val/mapping_acc30"] == 1.0
+    assert metrics["val/view_agree30/chair"] == pytest.approx(2 / 3)
+    assert metrics["val/view_agree30/mug"] == pytest.approx(1.0)
+    assert metrics["val/view_agree30"] == pytest.approx((2 / 3 + 1.0) / 2)
+    assert "val/frame_agree30" not in metrics  # needs labelled multi-view groups
+    # Only a frames set: view agreement alone, no pose metrics.
+    cb._reset()
+    cb.on_validation_batch_end(trainer, None, frames_out, {"R_cam_seq": R_cam_seq}, 0, 2)
+    only = {"val/view_agree30", "val/view_agree30/chair", "val/view_agree30/mug"}
+    assert set(cb.compute()) == only
+    # Without a frames loader (the demo's mapping + val) nothing of the kind is logged.
+    trainer.datamodule.val_loader_names = ["mapping", "val"]
+    cb.on_validation_epoch_start(trainer, None)
+    cb.on_validation_batch_end(trainer, None, frames_out, {"R_cam_seq": R_cam_seq}, 0, 2)
+    assert cb._views == [] and cb.compute() == {}
+
+
 def test_validation_step_returns_the_aligned_frame_of_each_group():
     # With the aligner off ("none"), the aligned frame is the sequence frame, so the returned
     # frame must be R_cam_seq^T R_cam_obj of any view: R_seq_obj of the group.
