@@ -1,8 +1,12 @@
 # The paper's run: DINOv3 ViT-L/16 + LoRA, M = 1016 cube, 256 crops, K = 4 views, 8 sequences per
 # GPU on 4 GPUs (effective 32), bf16-mixed, 15 epochs (~75k steps), uCO3D shards.
+# Validated where labels exist: Pascal3D+ val (val/acc30, through the per-category convention
+# mapping fitted on Pascal3D+ train), plus uCO3D val sequences, unlabelled (val/view_agree30).
 #   export DINOV3_WEIGHTS=/path/to/dinov3-vitl16     # a local save_pretrained folder or file
-#   export UCO3D_SHARDS=/path/to/uco3d_shards        # written by data_prep.uco3d
+#   export UCO3D_SHARDS=/path/to/uco3d_shards        # train-*.tar, val-*.tar from data_prep.uco3d
+#   export PASCAL3D_SHARDS=/path/to/pascal3d_shards  # train/, val/ from data_prep.benchmarks
 #   python train.py fit --config configs/paper.yaml [--config configs/ablations/<row>.yaml]
+# Every command, from a download: docs/uco3d.md, "From a download to the paper's run".
 seed_everything: 0
 
 trainer:
@@ -124,9 +128,10 @@ data:
   class_path: lightning_canon.data.datamodule.SequenceGroupDataModule
   init_args:
     train_shards: ${oc.env:UCO3D_SHARDS,data/uco3d}/train-*.tar
-    val_shards: ${oc.env:UCO3D_SHARDS,data/uco3d}/val-*.tar
-    mapping_shards: ${oc.env:UCO3D_SHARDS,data/uco3d}/mapping-*.tar
-    heldout_shards: ${oc.env:UCO3D_SHARDS,data/uco3d}/heldout-*.tar
+    val_shards: ${oc.env:PASCAL3D_SHARDS,data/pascal3d}/val/val-*.tar          # labelled, V = 1
+    mapping_shards: ${oc.env:PASCAL3D_SHARDS,data/pascal3d}/train/train-*.tar  # fits B_c
+    frames_shards: ${oc.env:UCO3D_SHARDS,data/uco3d}/val-*.tar                 # no labels
+    heldout_shards: ${oc.env:PASCAL3D_SHARDS,data/pascal3d}/val/val-*.tar      # train.py test
     views_per_group: 4
     groups_per_batch: 8              # per GPU
     crop_size: 256
@@ -138,6 +143,7 @@ data:
     geometric_aug_start_step: 7500
     photometric_aug: true
     pca_alignment: true
-    max_eval_groups: 512
+    max_eval_groups: null            # all of Pascal3D+ train and val (sorted by category)
+    max_frames_groups: 2048          # the first 2048 uCO3D val groups
     seed: 0
     synthetic: null

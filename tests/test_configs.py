@@ -81,6 +81,32 @@ def test_paper_base_matches_the_paper():
     assert model["lr"] == 1e-4 and model["lora_lr"] == 1e-5 and model["weight_decay"] == 0.05
 
 
+def test_paper_validates_where_labels_exist(monkeypatch):
+    # Pose metrics on Pascal3D+ (mapping fitted on its train split), the unlabelled uCO3D
+    # val sequences as the frames set, and a checkpoint monitor that these sets log.
+    monkeypatch.setenv("UCO3D_SHARDS", "/u")
+    monkeypatch.setenv("PASCAL3D_SHARDS", "/p")
+    for files in (["paper.yaml"], ["demo.yaml", "data/uco3d.yaml"]):
+        cfg = resolved(*files)
+        data = cfg["data"]["init_args"]
+        assert data["train_shards"] == "/u/train-*.tar"
+        assert data["frames_shards"] == "/u/val-*.tar"
+        assert data["val_shards"] == "/p/val/val-*.tar"
+        assert data["mapping_shards"] == "/p/train/train-*.tar"
+    monitors = [
+        c["init_args"]["monitor"]
+        for c in resolved("paper.yaml")["trainer"]["callbacks"]
+        if c["class_path"].endswith("ModelCheckpoint") and c["init_args"].get("monitor")
+    ]
+    assert monitors == ["val/acc30"]
+
+
+def test_demo_has_no_frames_set():
+    # The demo validates on its labelled mapping and val sets only, as before.
+    data = resolved("demo.yaml")["data"]["init_args"]
+    assert data["frames_shards"] is None and data["max_frames_groups"] is None
+
+
 @pytest.mark.parametrize("base", BASES)
 @pytest.mark.parametrize("diff", DIFFS)
 def test_diff_stacks_onto_base(base, diff):
