@@ -8,8 +8,9 @@ batches: all stored views of each group (or ``views`` stratified ones), determin
 Validation reads up to three named sets (:attr:`SequenceGroupDataModule.val_loader_names`):
 ``mapping`` (labelled samples that fit the per-category convention mapping), ``val`` (labelled
 samples scored after mapping: ``val/acc30``) and ``frames`` (multi-view sequences read *without*
-ground truth, e.g. uCO3D, for the label-free view agreement). Each is optional; a set whose
-shards carry no ``gt.json`` belongs in ``frames``, where nothing asks for it.
+ground truth, e.g. uCO3D, for the label-free view agreement). Each is optional. ``setup``
+refuses a ``val``, ``mapping`` or ``heldout`` set whose first sample has no ``gt.json`` (read
+with ground truth, every sample would be skipped): such shards belong in ``frames``.
 
 Two values cross into the workers through shared memory created in ``__init__`` (so before any
 worker starts): the global step (:meth:`SequenceGroupDataModule.set_global_step`, read by the
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import json
 import math
+import tarfile
 from pathlib import Path
 from typing import Any
 
@@ -319,6 +321,8 @@ class SequenceGroupDataModule(L.LightningDataModule):
                     self._shards[name] = expand_shards(patterns[name])
                 except FileNotFoundError as exn:
                     raise FileNotFoundError(f"{name}_shards: {exn}") from exn
+                if name in ("val", "mapping", "heldout"):
+                    _check_labelled(name, self._shards[name][0])
 
     def _resolved(self, name: str) -> list[str]:
         if name not in self._shards:
@@ -437,6 +441,32 @@ class SequenceGroupDataModule(L.LightningDataModule):
             num_workers=self.num_workers,
             persistent_workers=persistent and self.num_workers > 0,
             pin_memory=torch.cuda.is_available(),
+        )
+
+
+def _check_labelled(name: str, shard: str) -> None:
+    """Refuse a labelled set whose first sample has no ``gt.json`` (e.g. uCO3D shards).
+
+    Read with ground truth, every such sample would be skipped; unlabelled multi-view
+    sequences belong in ``frames_shards``. Only the first sample's tar headers are read; a
+    shard that cannot be opened is left to the reader (which skips and counts it).
+    """
+    members: set[str] = set()
+    try:
+        with tarfile.open(shard) as tar:
+            key = None
+            for info in tar:
+                stem, _, member = info.name.partition(".")
+                if key is not None and stem != key:
+                    break
+                key = stem
+                members.add(member)
+    except (OSError, tarfile.TarError):
+        return
+    if members and schema.GROUND_TRUTH not in members:
+        raise ValueError(
+            f"{name}_shards: {shard} has no {schema.GROUND_TRUTH} (no pose labels); "
+            "unlabelled multi-view sequences (uCO3D) belong in frames_shards"
         )
 
 

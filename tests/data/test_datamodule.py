@@ -126,6 +126,11 @@ def test_an_unlabelled_frames_set_is_read_without_ground_truth(shard_dir, tmp_pa
     with pytest.warns(UserWarning, match="gt.json"):
         assert list(labelled) == []
     assert dm.skipped == 3
+    # Named as a labelled set, such shards are refused before any loader starts.
+    with pytest.raises(ValueError, match="val_shards: .* has no gt.json .*frames_shards"):
+        make_dm(shard_dir, val_shards=str(tmp_path / "val-*.tar"))
+    with pytest.raises(ValueError, match="mapping_shards: .* has no gt.json"):
+        make_dm(shard_dir, mapping_shards=str(tmp_path / "val-*.tar"))
     # Without a labelled set, validation is the frames set alone.
     alone = make_dm(
         shard_dir, val_shards=None, mapping_shards=None, frames_shards=str(tmp_path / "val-*.tar")
