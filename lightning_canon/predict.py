@@ -37,10 +37,10 @@ Errors print one line on stderr; ``--debug`` shows the traceback instead.
 
 Checkpoints are read with ``torch.load(weights_only=True)``: tensors and plain data only, no
 code. Checkpoints written by ``train.py`` (LightningCLI) store the network as a
-``class_path``/``init_args`` config and load this way; the classes they name must live in
-``lightning_canon``. A checkpoint that stores pickled Python objects (e.g. a CanonModule built
-by hand with a network instance as a hyperparameter), or names classes outside
-``lightning_canon``, could run arbitrary code when loaded: it is refused unless
+``class_path``/``init_args`` config and load this way; the classes and functions they name must
+be on the allow-list of :mod:`lightning_canon.allowlist`. A checkpoint that stores pickled
+Python objects (e.g. a CanonModule built by hand with a network instance as a hyperparameter),
+or names other code, could run arbitrary code when loaded: it is refused unless
 ``--trust-checkpoint`` is given, which you should only do for files you made or trust.
 """
 
@@ -59,6 +59,8 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
+
+from lightning_canon import allowlist
 
 __all__ = [
     "DEFAULT_CROP_PADDING",
@@ -96,8 +98,6 @@ DEFAULT_CROP_PADDING = 0.1
 DEFAULT_MAX_PIXELS = 64_000_000
 MIN_IMAGE_SIDE = 8
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".gif", ".ppm")
-TRUSTED_INSTANTIATORS = frozenset({"lightning.pytorch.cli.instantiate_module"})
-TRUSTED_CLASS_PREFIX = "lightning_canon."
 GREY = 0.5  # crop border fill, as the training crops (128 / 255)
 OVERLAY_MAX_SIDE = 1024
 
@@ -132,21 +132,6 @@ class LoadedCheckpoint:
     trusted: bool
     global_step: int
     hyper_parameters: dict = field(default_factory=dict)
-
-
-def _class_paths(tree: Any) -> list[str]:
-    """Every string stored under a ``class_path``/``_class_path`` key, anywhere in ``tree``."""
-    found: list[str] = []
-    if isinstance(tree, dict):
-        for key, value in tree.items():
-            if key in ("class_path", "_class_path") and isinstance(value, str):
-                found.append(value)
-            else:
-                found.extend(_class_paths(value))
-    elif isinstance(tree, (list, tuple)):
-        for value in tree:
-            found.extend(_class_paths(value))
-    return found
 
 
 def _run_config(path: Path) -> dict[str, Any]:
@@ -199,9 +184,11 @@ def load_checkpoint(
 
     The file is first read with ``torch.load(weights_only=True, mmap=True)`` (tensors and plain
     containers only; nothing is executed and tensor data is not read yet) and checked: it must
-    be a Lightning checkpoint of a CanonModule, and every ``class_path`` in its hyperparameters
-    must name a ``lightning_canon`` class (LightningCLI rebuilds the network from them). A file
-    that needs full unpickling, or names other classes, is refused unless ``trust``.
+    be a Lightning checkpoint of a CanonModule, and every class or function its hyperparameters
+    name (``class_path`` or any other string jsonargparse could import) must be allowed by
+    :mod:`lightning_canon.allowlist` (LightningCLI rebuilds the network from them, under the
+    same rule). A file that needs full unpickling, or names other code, is refused unless
+    ``trust``.
 
     The crop size is, in order: ``crop_size``; ``hyper_parameters["crop_size"]``; the run's
     ``config.yaml`` next to the checkpoint folder (``data.init_args.crop_size``); a ViT
@@ -209,7 +196,7 @@ def load_checkpoint(
 
     Args:
         path: the ``.ckpt`` file.
-        trust: allow full unpickling and foreign class paths (only for trusted files).
+        trust: allow full unpickling and code outside the allow-list (only for trusted files).
         device: torch device for the model.
         crop_size: override of the network's crop size.
         crop_padding: override of the crop padding fraction.
@@ -263,13 +250,10 @@ def load_checkpoint(
             f"{path} is not a lightning_canon CanonModule checkpoint (no 'net' hyperparameter "
             "or 'vertices' buffer)"
         )
-    foreign = [c for c in _class_paths(hparams) if not c.startswith(TRUSTED_CLASS_PREFIX)]
-    instantiator = hparams.get("_instantiator")
-    if instantiator is not None and instantiator not in TRUSTED_INSTANTIATORS:
-        foreign.append(f"_instantiator={instantiator}")
+    foreign = allowlist.refused_names(hparams)
     if foreign and not trust:
         raise InputError(
-            f"{path} names classes outside lightning_canon ({', '.join(sorted(set(foreign)))}), "
+            f"{path} names code that is not allowed ({', '.join(foreign)}; {allowlist.rule()}), "
             "which loading would import and call; re-run with --trust-checkpoint only if you "
             "trust this file"
         )
@@ -282,10 +266,16 @@ def load_checkpoint(
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            module = CanonModule.load_from_checkpoint(
-                path, map_location="cpu", weights_only=not needs_trust
-            )
+            with allowlist.enforced(not trust):
+                module = CanonModule.load_from_checkpoint(
+                    path, map_location="cpu", weights_only=not needs_trust
+                )
     except Exception as exn:
+        if refused := allowlist.refused_import(exn):
+            raise InputError(
+                f"{path} names code that is not allowed ({refused}; {allowlist.rule()}); "
+                "re-run with --trust-checkpoint only if you trust this file"
+            ) from None
         raise InputError(f"could not rebuild the model from {path} ({_one_line(exn)})") from exn
     module = module.to(device).eval()
     return LoadedCheckpoint(

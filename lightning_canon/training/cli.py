@@ -12,19 +12,31 @@ Configs are parsed in jsonargparse's ``omegaconf+`` mode: ``${...}`` interpolati
 ``${oc.env:VAR}``) are resolved after all ``--config`` files and command-line overrides are
 merged, so an ablation file can change a value that the base interpolates. Every run folder
 (``<logger save_dir>/<name>/version_N/``) receives the resolved ``config.yaml``.
+
+Configs, overrides and the hyperparameters of ``--ckpt_path`` may only name the classes and
+functions of :mod:`lightning_canon.allowlist`; any other name is refused before it is imported
+(one line on stderr, exit code 2). ``--ckpt_path`` must load with ``torch.load(weights_only=True)``:
+LightningCLI reads its hyperparameters before the trainer and its plugins exist, so a checkpoint
+that holds pickled objects is refused here whatever ``AtomicCheckpointIO(trust_checkpoint=...)``
+says.
 """
 
 from __future__ import annotations
 
+import pickle
+import sys
+import zipfile
 from collections.abc import Sequence
-from typing import Any
+from pathlib import Path
+from typing import Any, NoReturn
 
 from lightning.pytorch import LightningDataModule
-from lightning.pytorch.cli import LightningCLI
+from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
+from lightning_canon import allowlist
 from lightning_canon.training.module import CanonModule
 
-__all__ = ["SUBCOMMANDS", "CanonCLI", "main"]
+__all__ = ["SUBCOMMANDS", "CanonArgumentParser", "CanonCLI", "main"]
 
 SUBCOMMANDS = ("fit", "validate", "test", "predict")
 PARSER_MODE = "omegaconf+"
@@ -37,8 +49,63 @@ def parser_kwargs() -> dict[str, Any]:
     return kwargs
 
 
+class CanonArgumentParser(LightningArgumentParser):
+    """The CLI's parser: a name refused by the allow-list is reported as one line."""
+
+    def error(self, message: str, ex: Exception | None = None) -> NoReturn:  # noqa: D102
+        name = allowlist.refused_import(message) if self.exit_on_error else None
+        if name is not None:
+            raise allowlist.NotAllowedError(
+                f"{name} is not allowed ({allowlist.rule()}); nothing was imported from it"
+            ) from None
+        super().error(message, ex)
+
+
+def _check_resumable(path: str) -> None:
+    """``--ckpt_path`` must be a checkpoint that loads without unpickling (see the module doc)."""
+    import torch
+
+    if not zipfile.is_zipfile(path):
+        raise allowlist.NotAllowedError(f"--ckpt_path {path} is not a PyTorch checkpoint")
+    try:
+        torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except pickle.UnpicklingError:
+        raise allowlist.NotAllowedError(
+            f"--ckpt_path {path} holds pickled Python objects, which could run code when loaded; "
+            "train.py reads its hyperparameters with torch.load(weights_only=True) before the "
+            "trainer and its plugins exist, so it cannot resume from this file whatever "
+            "trust_checkpoint says (from Python, Trainer(plugins=[AtomicCheckpointIO("
+            "trust_checkpoint=True)]).fit(model, ckpt_path=...) can, for a file you trust)"
+        ) from None
+    except Exception as exn:
+        raise allowlist.NotAllowedError(
+            f"--ckpt_path {path} is a corrupt or unreadable checkpoint ({type(exn).__name__})"
+        ) from None
+
+
 class CanonCLI(LightningCLI):
-    """LightningCLI for :class:`CanonModule` (or a subclass) and any LightningDataModule."""
+    """LightningCLI for :class:`CanonModule` (or a subclass) and any LightningDataModule.
+
+    Parsing, ``--ckpt_path`` hyperparameters included, runs under
+    :func:`lightning_canon.allowlist.enforced`; a refused name or an unusable ``--ckpt_path``
+    ends the program with one line on stderr and exit code 2.
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("parser_class", CanonArgumentParser)
+        try:
+            with allowlist.enforced():
+                super().__init__(*args, **kwargs)
+        except allowlist.NotAllowedError as exn:
+            print(f"error: {exn}", file=sys.stderr)
+            raise SystemExit(2) from None
+
+    def parse_arguments(self, parser: LightningArgumentParser, args: Any) -> None:
+        super().parse_arguments(parser, args)
+        subcommand = self.config.get("subcommand")
+        ckpt_path = self.config[subcommand].get("ckpt_path") if subcommand else None
+        if ckpt_path and Path(ckpt_path).is_file():
+            _check_resumable(ckpt_path)
 
 
 def main(args: Sequence[str] | None = None, run: bool = True) -> CanonCLI:
