@@ -228,9 +228,12 @@ class AtomicCheckpointIO(TorchCheckpointIO):
     killed save is overwritten by the next save of that name (and never matches
     ``--ckpt_path last``). Remote paths (``s3://`` ...) use Lightning's own writer.
 
-    Load (resume with ``--ckpt_path``): ``torch.load(weights_only=True)`` unless the caller asks
-    otherwise or ``trust_checkpoint`` is set; a checkpoint that needs unpickling is refused with
-    :class:`UntrustedCheckpointError`.
+    Load (``Trainer.fit(..., ckpt_path=...)``): ``torch.load(weights_only=True)`` unless the
+    caller asks otherwise or ``trust_checkpoint`` is set; a checkpoint that needs unpickling is
+    refused with :class:`UntrustedCheckpointError`. ``train.py --ckpt_path`` never gets here with
+    such a file: LightningCLI reads the checkpoint's hyperparameters with ``weights_only=True``
+    before the trainer exists, and ``CanonCLI`` refuses the file then (exit 2), so
+    ``trust_checkpoint`` only matters from Python.
 
     Args:
         trust_checkpoint: allow full unpickling of checkpoints (only for files you trust).
@@ -276,7 +279,7 @@ class AtomicCheckpointIO(TorchCheckpointIO):
             if weights_only:
                 raise UntrustedCheckpointError(
                     f"checkpoint {path} holds pickled Python objects, which could run code when "
-                    "loaded; resume from it only if you trust the file, with trainer.plugins "
-                    "AtomicCheckpointIO init_args trust_checkpoint: true"
+                    "loaded; resume from it only if you trust the file, from Python with "
+                    "plugins=[AtomicCheckpointIO(trust_checkpoint=True)] (train.py cannot)"
                 ) from exn
         return super().load_checkpoint(path, map_location=map_location, weights_only=False)
