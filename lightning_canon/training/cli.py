@@ -36,7 +36,7 @@ from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 from lightning_canon import allowlist
 from lightning_canon.training.module import CanonModule
 
-__all__ = ["SUBCOMMANDS", "CanonArgumentParser", "CanonCLI", "main"]
+__all__ = ["SUBCOMMANDS", "CanonArgumentParser", "CanonCLI", "UnusableCheckpointError", "main"]
 
 SUBCOMMANDS = ("fit", "validate", "test", "predict")
 PARSER_MODE = "omegaconf+"
@@ -61,16 +61,20 @@ class CanonArgumentParser(LightningArgumentParser):
         super().error(message, ex)
 
 
+class UnusableCheckpointError(ValueError):
+    """``--ckpt_path`` is not a checkpoint that ``train.py`` can read (one line, exit 2)."""
+
+
 def _check_resumable(path: str) -> None:
     """``--ckpt_path`` must be a checkpoint that loads without unpickling (see the module doc)."""
     import torch
 
     if not zipfile.is_zipfile(path):
-        raise allowlist.NotAllowedError(f"--ckpt_path {path} is not a PyTorch checkpoint")
+        raise UnusableCheckpointError(f"--ckpt_path {path} is not a PyTorch checkpoint")
     try:
         torch.load(path, map_location="cpu", weights_only=True, mmap=True)
     except pickle.UnpicklingError:
-        raise allowlist.NotAllowedError(
+        raise UnusableCheckpointError(
             f"--ckpt_path {path} holds pickled Python objects, which could run code when loaded; "
             "train.py reads its hyperparameters with torch.load(weights_only=True) before the "
             "trainer and its plugins exist, so it cannot resume from this file whatever "
@@ -78,7 +82,7 @@ def _check_resumable(path: str) -> None:
             "trust_checkpoint=True)]).fit(model, ckpt_path=...) can, for a file you trust)"
         ) from None
     except Exception as exn:
-        raise allowlist.NotAllowedError(
+        raise UnusableCheckpointError(
             f"--ckpt_path {path} is a corrupt or unreadable checkpoint ({type(exn).__name__})"
         ) from None
 
@@ -96,7 +100,7 @@ class CanonCLI(LightningCLI):
         try:
             with allowlist.enforced():
                 super().__init__(*args, **kwargs)
-        except allowlist.NotAllowedError as exn:
+        except (allowlist.NotAllowedError, UnusableCheckpointError) as exn:
             print(f"error: {exn}", file=sys.stderr)
             raise SystemExit(2) from None
 

@@ -345,3 +345,16 @@ def test_refused_names_looks_at_every_string_but_not_at_data():
     assert not allowlist.is_allowed("lightning.pytorch.callbacks.lambda_function.LambdaCallback")
     assert not allowlist.is_allowed("torch.load")
     assert not allowlist.is_allowed("lightning_canon")  # a module, not a class or function
+
+
+@pytest.mark.parametrize("content", [b"random bytes", b"PK\x03\x04 truncated zip"])
+def test_train_py_reports_an_unreadable_ckpt_path_in_one_line(tmp_path, capsys, content):
+    from lightning_canon.training.cli import main
+
+    bad = tmp_path / "bad.ckpt"
+    bad.write_bytes(content)
+    with pytest.raises(SystemExit) as exc, warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        main(["validate", "--config", DEMO, "--ckpt_path", str(bad)])
+    assert exc.value.code == 2
+    assert str(bad) in _one_line(capsys.readouterr().err)
