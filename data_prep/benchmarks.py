@@ -15,6 +15,13 @@ stops after ``N`` written samples. ``OUT/manifest.json`` (written last) records 
 split, options, shards, counts per category, the skipped entries with their reason, and the
 categories missing from the packaged symmetry table (evaluated as asymmetric, class 1).
 
+A rerun into the same folder replaces the split's shard set: the old manifest is removed before
+the first shard is written, the split's shards that the new run did not write are removed when
+the writer closes, and the new manifest lands last (written beside and renamed), so a folder
+with a manifest holds exactly the shards it lists. Bad arguments (a missing or empty root, an
+``--out`` that is a file, ``--limit 0``, ...) are reported as one line with exit code 2 before
+anything is written.
+
 REAL275 pickles and ImageNet3D's pickled ``.npz`` records are unpickled by their adapters, so
 converting those benchmarks requires trusting the downloaded files; the shards written here
 contain no pickle.
@@ -24,20 +31,61 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from data_prep.shards import ShardWriter
+from data_prep.shards import ShardWriter, check_prefix
 from lightning_canon.data import schema
 from lightning_canon.eval.benchmarks import BENCHMARKS, EntryFault, get_adapter, record_to_group
 from lightning_canon.eval.symmetry import load_symmetry_table
 
-__all__ = ["convert", "main"]
+__all__ = ["BenchmarkInputError", "convert", "main"]
 
 MANIFEST = "manifest.json"
+MIN_SIZE = 8
+
+
+class BenchmarkInputError(ValueError):
+    """A bad argument or benchmark root, found before anything is written."""
+
+
+def _check_arguments(
+    root: Path,
+    out: Path,
+    split: str,
+    size: int,
+    limit: int | None,
+    samples_per_shard: int,
+    frame_stride: int | None,
+) -> None:
+    try:
+        check_prefix(split)
+    except ValueError as exn:
+        raise BenchmarkInputError(f"--split: {exn}") from None
+    if not root.exists():
+        raise BenchmarkInputError(f"--root {root} does not exist")
+    if not root.is_dir():
+        raise BenchmarkInputError(f"--root {root} is not a folder")
+    if not any(root.iterdir()):
+        raise BenchmarkInputError(f"--root {root} is empty")
+    for parent in (out, *out.parents):
+        if parent.exists():
+            if not parent.is_dir():
+                raise BenchmarkInputError(f"--out {out}: {parent} exists and is not a folder")
+            break
+    if size < MIN_SIZE:
+        raise BenchmarkInputError(f"--size must be >= {MIN_SIZE}, got {size}")
+    for flag, value in (
+        ("--limit", limit),
+        ("--samples-per-shard", samples_per_shard),
+        ("--frame-stride", frame_stride),
+    ):
+        if value is not None and value < 1:
+            raise BenchmarkInputError(f"{flag} must be >= 1, got {value}")
 
 
 def convert(
@@ -66,19 +114,31 @@ def convert(
 
     Returns:
         The manifest (also written to ``out/manifest.json``).
+
+    Raises:
+        BenchmarkInputError: a bad argument, or ``root`` holds no entries of ``split``
+            (nothing written).
     """
     from tqdm import tqdm
 
+    root, out = Path(root), Path(out)
+    _check_arguments(root, out, split, size, limit, samples_per_shard, frame_stride)
     kwargs = {"frame_stride": frame_stride} if name == "objectron" and frame_stride else {}
     adapter = get_adapter(name, **kwargs)
-    root, out = Path(root), Path(out)
-    entries = adapter.entries(root, split)
+    try:
+        entries = adapter.entries(root, split)
+    except (FileNotFoundError, NotADirectoryError) as exn:
+        raise BenchmarkInputError(f"--root {root}: {exn}") from None
+    if not entries:
+        raise BenchmarkInputError(f"--root {root}: no {name} entries for split {split!r}")
     skipped: list[dict[str, str]] = []
     categories: Counter[str] = Counter()
     keys: set[str] = set()
     written = 0
     table = load_symmetry_table()
     bar = tqdm(entries, desc=f"{name}/{split}", unit="entry", disable=not show_progress)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / MANIFEST).unlink(missing_ok=True)  # incomplete until the new manifest lands
     with ShardWriter(out, prefix=split, max_samples=samples_per_shard) as writer:
         for entry in bar:
             bar.set_postfix(written=written, skipped=len(skipped), refresh=False)
@@ -133,7 +193,9 @@ def convert(
         "skipped": skipped,
         "schema_version": schema.SCHEMA_VERSION,
     }
-    (out / MANIFEST).write_text(json.dumps(manifest, indent=2))
+    partial = out / (MANIFEST + ".partial")
+    partial.write_text(json.dumps(manifest, indent=2))
+    os.replace(partial, out / MANIFEST)
     return manifest
 
 
@@ -156,18 +218,23 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """CLI entry point; returns the exit code (0, or 1 when nothing could be converted)."""
+    """CLI entry point; returns the exit code (0; 1 when nothing could be converted; 2 for a
+    bad argument or root, reported as one line on stderr)."""
     args = _parse(argv)
-    manifest = convert(
-        args.name,
-        args.root,
-        args.out,
-        split=args.split,
-        size=args.size,
-        limit=args.limit,
-        samples_per_shard=args.samples_per_shard,
-        frame_stride=args.frame_stride,
-    )
+    try:
+        manifest = convert(
+            args.name,
+            args.root,
+            args.out,
+            split=args.split,
+            size=args.size,
+            limit=args.limit,
+            samples_per_shard=args.samples_per_shard,
+            frame_stride=args.frame_stride,
+        )
+    except BenchmarkInputError as exn:
+        print(f"python -m data_prep.benchmarks: error: {exn}", file=sys.stderr)
+        return 2
     print(
         f"{args.name}/{args.split}: {manifest['num_written']} samples written, "
         f"{manifest['num_skipped']} skipped {manifest['skipped_by_reason']}, "

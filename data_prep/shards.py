@@ -5,6 +5,10 @@ members of :mod:`lightning_canon.data.schema`. Shards are written under a tempor
 (``...tar.partial``) and renamed only once complete, so a crashed or interrupted writer never
 leaves a file that looks like a valid shard. Members carry fixed metadata (mtime 0, uid/gid 0,
 mode 0644), so the same samples always give byte-identical shards.
+
+A writer owns the shard set of its prefix in its folder: when it closes, the
+``{prefix}-{index:06d}.tar`` (and ``.partial``) files it did not write, left by an earlier and
+larger run, are removed, so the folder holds exactly the shards the new manifest lists.
 """
 
 from __future__ import annotations
@@ -22,17 +26,25 @@ import numpy as np
 
 from lightning_canon.data import schema
 
-__all__ = ["ShardWriter", "contact_sheet", "read_shard"]
+__all__ = ["ShardWriter", "check_prefix", "contact_sheet", "read_shard"]
 
 _PARTIAL_SUFFIX = ".partial"
 _PREFIX_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*")
 
 
+def check_prefix(prefix: str) -> None:
+    """Raise ``ValueError`` unless ``prefix`` is a safe shard name prefix."""
+    if not _PREFIX_RE.fullmatch(prefix):
+        # The prefix becomes a file name in out_dir: never a path that could leave it.
+        raise ValueError(f"shard prefix must match [A-Za-z0-9][A-Za-z0-9_-]*, got {prefix!r}")
+
+
 class ShardWriter:
     """Writes samples into ``out_dir/{prefix}-{index:06d}.tar``, at most ``max_samples`` each.
 
-    Use as a context manager; on a clean exit the last shard is finalised, on an exception the
-    shard being written is deleted (the shards already finalised stay).
+    Use as a context manager; on a clean exit the last shard is finalised and the folder's other
+    shards of the same prefix are removed (see :meth:`close`); on an exception the shard being
+    written is deleted (the shards already finalised stay).
 
     Args:
         out_dir: folder to write into (created if missing).
@@ -43,9 +55,7 @@ class ShardWriter:
     def __init__(self, out_dir: str | os.PathLike, prefix: str, max_samples: int = 64) -> None:
         if max_samples < 1:
             raise ValueError(f"max_samples must be >= 1, got {max_samples}")
-        if not _PREFIX_RE.fullmatch(prefix):
-            # The prefix becomes a file name in out_dir: never a path that could leave it.
-            raise ValueError(f"shard prefix must match [A-Za-z0-9][A-Za-z0-9_-]*, got {prefix!r}")
+        check_prefix(prefix)
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.prefix = prefix
@@ -89,8 +99,21 @@ class ShardWriter:
         self._tar, self._partial = None, None
 
     def close(self) -> list[str]:
-        """Finalise the open shard; returns the file names of all shards written."""
+        """Finalise the open shard and drop stale shards of this prefix.
+
+        Stale: a ``{prefix}-{index:06d}.tar`` or ``.tar.partial`` in the folder that this
+        writer did not write (e.g. ``test-000001.tar`` of an earlier run that wrote more
+        samples); readers that glob the folder would read it although no manifest lists it.
+
+        Returns:
+            The file names of all shards written.
+        """
         self._finish_shard()
+        stale = re.compile(rf"{re.escape(self.prefix)}-\d{{6}}\.tar({re.escape(_PARTIAL_SUFFIX)})?")
+        keep = set(self.shards)
+        for path in self.out_dir.iterdir():
+            if stale.fullmatch(path.name) and path.name not in keep and not path.is_dir():
+                path.unlink(missing_ok=True)
         return list(self.shards)
 
     def abort(self) -> None:

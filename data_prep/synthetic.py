@@ -28,7 +28,7 @@ import json
 import math
 import multiprocessing
 import os
-import re
+import sys
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -45,6 +45,7 @@ from lightning_canon.data import schema
 __all__ = [
     "SPLITS",
     "SequencePlan",
+    "check_arguments",
     "generate_dataset",
     "generate_sequence",
     "main",
@@ -53,7 +54,6 @@ __all__ = [
 
 SPLITS: tuple[str, ...] = ("train", "val", "heldout")
 MANIFEST = "manifest.json"
-_SHARD_RE = re.compile(r"^(train|val|heldout)-\d{6}\.tar(\.partial)?$")
 
 
 @dataclass(frozen=True)
@@ -442,6 +442,46 @@ def _init_worker() -> None:
     torch.set_num_threads(1)
 
 
+def check_arguments(
+    out_dir: str | os.PathLike,
+    sequences: int,
+    frames_per_sequence: int,
+    image_size: int,
+    categories: Sequence[str] | None = None,
+    heldout_categories: Sequence[str] = (),
+    val_fraction: float = 0.1,
+    workers: int = 1,
+    shard_size: int = 64,
+) -> None:
+    """Raise ``ValueError`` naming the first bad argument of :func:`generate_dataset`.
+
+    Nothing is written: a run with a bad argument leaves an existing dataset as it was.
+    """
+    names = list(CATEGORIES if categories is None else categories)
+    unknown = [c for c in [*names, *heldout_categories] if c not in SYMMETRY]
+    if unknown:
+        raise ValueError(f"unknown categories {unknown}; known: {', '.join(CATEGORIES)}")
+    if not names:
+        raise ValueError("need at least one category")
+    for flag, value, least in (
+        ("--sequences", sequences, 1),
+        ("--frames-per-sequence", frames_per_sequence, 1),
+        ("--image-size", image_size, 8),
+        ("--workers", workers, 1),
+        ("--shard-size", shard_size, 1),
+    ):
+        if value < least:
+            raise ValueError(f"{flag} must be >= {least}, got {value}")
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"--val-fraction must be in [0, 1), got {val_fraction}")
+    out = Path(out_dir)
+    for parent in (out, *out.parents):
+        if parent.exists():
+            if not parent.is_dir():
+                raise ValueError(f"--out {out}: {parent} exists and is not a folder")
+            break
+
+
 # ----------------------------------------------------------------------------- dataset
 
 
@@ -465,7 +505,8 @@ def generate_dataset(
     order, so shards are byte-identical for any number of workers.
 
     Args:
-        out_dir: output folder (created). Its old shards and manifest are replaced.
+        out_dir: output folder (created). Its old shards and manifest are replaced; every
+            argument is checked (:func:`check_arguments`) before anything in it is touched.
         sequences: number of sequences N (one sample of V = ``frames_per_sequence`` views each).
         frames_per_sequence: F, the views per sequence.
         image_size: S, the side of the square frames.
@@ -484,12 +525,18 @@ def generate_dataset(
     """
     from tqdm.auto import tqdm
 
+    check_arguments(
+        out_dir,
+        sequences,
+        frames_per_sequence,
+        image_size,
+        categories,
+        heldout_categories,
+        val_fraction,
+        workers,
+        shard_size,
+    )
     categories = list(CATEGORIES if categories is None else categories)
-    unknown = [c for c in [*categories, *heldout_categories] if c not in SYMMETRY]
-    if unknown:
-        raise ValueError(f"unknown categories {unknown}; known: {', '.join(CATEGORIES)}")
-    if sequences < 1 or frames_per_sequence < 1 or image_size < 8:
-        raise ValueError("need sequences >= 1, frames_per_sequence >= 1 and image_size >= 8")
     heldout = [c for c in dict.fromkeys(heldout_categories) if c in categories]
     plans = plan_sequences(sequences, categories, heldout, val_fraction)
 
@@ -529,11 +576,7 @@ def generate_dataset(
     finally:
         bar.close()
         torch.set_num_threads(threads)
-    shards = {split: w.close() for split, w in writers.items()}
-    keep = {name for names in shards.values() for name in names}
-    for path in out.iterdir():
-        if _SHARD_RE.match(path.name) and path.name not in keep:
-            path.unlink()
+    shards = {split: w.close() for split, w in writers.items()}  # each drops its stale shards
 
     manifest = {
         "schema_version": schema.SCHEMA_VERSION,
@@ -592,19 +635,22 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "--contact-sheet", default=None, help="also save a PNG of the first train shard"
     )
     args = parser.parse_args(argv)
-    manifest = generate_dataset(
-        args.out,
+    options = dict(
         sequences=args.sequences,
         frames_per_sequence=args.frames_per_sequence,
         image_size=args.image_size,
-        seed=args.seed,
         categories=args.categories,
         heldout_categories=args.heldout_categories,
         val_fraction=args.val_fraction,
         workers=args.workers,
         shard_size=args.shard_size,
-        progress=not args.no_progress,
     )
+    try:
+        check_arguments(args.out, **options)
+    except ValueError as exn:  # a user mistake: one line, exit 2, the output untouched
+        print(f"{parser.prog}: error: {exn}", file=sys.stderr)
+        raise SystemExit(2) from None
+    manifest = generate_dataset(args.out, seed=args.seed, progress=not args.no_progress, **options)
     if args.contact_sheet:
         split = next(s for s in SPLITS if manifest["splits"][s]["shards"])
         contact_sheet(Path(args.out) / manifest["splits"][split]["shards"][0], args.contact_sheet)

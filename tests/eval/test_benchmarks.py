@@ -232,8 +232,9 @@ def test_cli_limit_and_unknown_root(fixture_roots, tmp_path: Path) -> None:
     out = tmp_path / "lim"
     assert convert_main(["objectron", "--root", str(root), "--out", str(out), "--limit", "1"]) == 0
     assert json.loads((out / "manifest.json").read_text())["num_written"] == 1
-    with pytest.raises(FileNotFoundError):
-        convert_main(["pascal3d", "--root", str(tmp_path / "nothing"), "--out", str(out)])
+    # A missing root is a user error (exit 2), found before the output is touched.
+    assert convert_main(["pascal3d", "--root", str(tmp_path / "nothing"), "--out", str(out)]) == 2
+    assert json.loads((out / "manifest.json").read_text())["num_written"] == 1
 
 
 def test_broken_record_is_reported_not_raised(tmp_path: Path) -> None:

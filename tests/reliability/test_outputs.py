@@ -1,0 +1,190 @@
+"""One rule for outputs (a run owns what it writes, nothing collides) and user errors exit 2.
+
+* data prep: a rerun into a folder replaces the split's shard set, so the folder never holds a
+  shard that its manifest does not list; every argument is checked before the output is
+  touched, and bad arguments are one line with exit code 2.
+* predict: output names never collide; bad ``--out``, ``--crop-size`` and ``--device`` are one
+  line with exit code 2 before the model is loaded; evaluate refuses a shard with a pickle
+  member the same way.
+* training: concurrent runs in one ``runs/`` folder claim distinct versions, and W&B writes
+  nothing outside the run folder.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from data_prep import benchmarks, synthetic
+from data_prep.shards import ShardWriter
+
+REPO = Path(__file__).resolve().parents[2]
+SYNTH = dict(sequences=6, frames_per_sequence=2, image_size=16, seed=3, shard_size=1)
+
+
+def _env(**extra: str) -> dict:
+    return dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1", **extra)
+
+
+def _run(*args: str, timeout: int = 240, **env: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, *args],
+        cwd=REPO,
+        env=_env(**env),
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def _one_line_exit_2(proc: subprocess.CompletedProcess, *words: str) -> str:
+    """The process failed as a user error: exit 2, one stderr line, no traceback."""
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode == 2, (proc.returncode, proc.stderr[-3000:])
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    for word in words:
+        assert word in lines[0], lines[0]
+    return lines[0]
+
+
+def _in_process(main, argv: list[str], capsys) -> subprocess.CompletedProcess:
+    """Run a CLI ``main`` here (faster than a subprocess); its exit code and output."""
+    capsys.readouterr()
+    try:
+        code = main(argv)
+    except SystemExit as exit_:
+        code = exit_.code
+    captured = capsys.readouterr()
+    code = code if isinstance(code, int) else 0
+    return subprocess.CompletedProcess(argv, code, captured.out, captured.err)
+
+
+def _benchmark_fixtures():
+    """``tests/eval/fixtures_benchmarks.py``, loaded by path (pytest's importlib mode)."""
+    name = "fixtures_benchmarks"
+    if name not in sys.modules:
+        path = REPO / "tests" / "eval" / f"{name}.py"
+        spec = importlib.util.spec_from_file_location(name, path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+    return sys.modules[name]
+
+
+# ----------------------------------------------------------------------------------- data prep
+def test_shard_writer_owns_its_prefix_in_the_folder(tmp_path):
+    for name in ("train-000000.tar", "train-000003.tar", "train-000004.tar.partial"):
+        (tmp_path / name).write_bytes(b"stale")
+    others = ("val-000007.tar", "train_extra-000009.tar", "notes.txt")
+    for name in others:
+        (tmp_path / name).write_bytes(b"not ours")
+    with ShardWriter(tmp_path, "train", max_samples=1) as writer:
+        writer.write({"__key__": "a", "meta.json": b"{}"})
+    assert sorted(p.name for p in tmp_path.glob("train-*")) == ["train-000000.tar"]
+    assert (tmp_path / "train-000000.tar").read_bytes() != b"stale"
+    assert all((tmp_path / name).read_bytes() == b"not ours" for name in others)
+
+
+def test_benchmark_rerun_with_fewer_samples_leaves_no_stale_shard(tmp_path):
+    from lightning_canon.evaluate import resolve_shards
+
+    root = tmp_path / "pascal"
+    root.mkdir()
+    _benchmark_fixtures().write_pascal3d(root)
+    out = tmp_path / "out"
+    base = ["pascal3d", "--root", str(root), "--out", str(out), "--size", "32"]
+    assert benchmarks.main([*base, "--samples-per-shard", "1"]) == 0
+    assert len(list(out.glob("test-*.tar"))) >= 2
+    assert benchmarks.main([*base, "--samples-per-shard", "1", "--limit", "1"]) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["shards"] == ["test-000000.tar"]
+    assert sorted(p.name for p in out.glob("test-*")) == manifest["shards"]
+    assert [Path(p).name for p in resolve_shards(str(out))] == manifest["shards"]
+    assert not list(out.glob("*.partial"))
+
+
+def test_synthetic_rerun_with_fewer_sequences_leaves_no_stale_shard(tmp_path):
+    synthetic.generate_dataset(tmp_path, progress=False, **SYNTH)
+    before = {p.name for p in tmp_path.glob("*.tar")}
+    manifest = synthetic.generate_dataset(tmp_path, progress=False, **{**SYNTH, "sequences": 3})
+    listed = {name for split in manifest["splits"].values() for name in split["shards"]}
+    assert len(listed) < len(before)
+    assert {p.name for p in tmp_path.glob("*.tar")} == listed
+
+
+def test_synthetic_bad_argument_leaves_a_complete_dataset_untouched(tmp_path, capsys):
+    synthetic.generate_dataset(tmp_path, progress=False, **SYNTH)
+    files = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    # The real entry point once, the other arguments in this process.
+    proc = _run("-m", "data_prep.synthetic", "--out", str(tmp_path), "--shard-size", "0")
+    _one_line_exit_2(proc, "--shard-size")
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == files
+    for flag, value in (
+        ("--sequences", "0"),
+        ("--image-size", "4"),
+        ("--frames-per-sequence", "0"),
+        ("--workers", "0"),
+        ("--val-fraction", "1.5"),
+    ):
+        argv = ["--out", str(tmp_path), "--no-progress", flag, value]
+        _one_line_exit_2(_in_process(synthetic.main, argv, capsys), flag)
+        assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == files, flag
+
+
+def test_synthetic_out_naming_a_file_is_a_user_error(tmp_path, capsys):
+    target = tmp_path / "a_file"
+    target.write_text("keep me")
+    for out in (target, target / "sub"):
+        argv = ["--out", str(out), "--sequences", "2", "--no-progress"]
+        _one_line_exit_2(_in_process(synthetic.main, argv, capsys), "--out", "not a folder")
+    assert target.read_text() == "keep me"
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["missing_root", "empty_root", "root_is_file", "out_is_file", "limit_0", "size_4", "shards_0"],
+)
+def test_benchmark_cli_user_errors_exit_2(tmp_path, case, capsys):
+    root = tmp_path / "root"
+    root.mkdir()
+    (root / "Annotations").mkdir()  # not empty, but holds no entries
+    out = tmp_path / "out"
+    extra: list[str] = []
+    if case == "missing_root":
+        root = tmp_path / "nothing"
+    elif case == "empty_root":
+        root = tmp_path / "empty"
+        root.mkdir()
+    elif case == "root_is_file":
+        root = tmp_path / "file"
+        root.write_text("x")
+    elif case == "out_is_file":
+        out = tmp_path / "out.txt"
+        out.write_text("keep me")
+    else:
+        flag = {"limit_0": "--limit", "size_4": "--size", "shards_0": "--samples-per-shard"}[case]
+        extra = [flag, "4" if case == "size_4" else "0"]
+    argv = ["pascal3d", "--root", str(root), "--out", str(out), *extra]
+    if case == "missing_root":  # the real entry point once
+        proc = _run("-m", "data_prep.benchmarks", *argv)
+    else:
+        proc = _in_process(benchmarks.main, argv, capsys)
+    _one_line_exit_2(proc, "error:")
+    if case == "out_is_file":
+        assert out.read_text() == "keep me"
+    else:
+        assert not out.exists()
+
+
+def test_benchmark_root_without_entries_is_a_user_error(tmp_path):
+    root = tmp_path / "root"
+    (root / "Annotations").mkdir(parents=True)
+    with pytest.raises(benchmarks.BenchmarkInputError, match="--root"):
+        benchmarks.convert("pascal3d", root, tmp_path / "out", show_progress=False)
+    assert not (tmp_path / "out").exists()
