@@ -41,10 +41,12 @@ Data arguments take a folder, a glob, a brace pattern or a comma list of shards.
 else every ``*.tar``. So ``--benchmark synthetic --data DIR --mapping-from DIR`` evaluates the
 synthetic world's held-out categories with the mapping fitted on its training split.
 
-Exit codes: 0 done; 2 bad input (missing shards, shards without ground truth, a bad or
-untrusted checkpoint, bad arguments); 1 an unexpected internal error. Errors print one line on
-stderr; ``--debug`` shows the traceback. Checkpoints load as in :mod:`lightning_canon.predict`
-(``weights_only=True``; ``--trust-checkpoint`` for files that need full unpickling).
+Exit codes: 0 done; 2 bad input (missing shards, shards without ground truth or with a member
+that could run code when decoded, a bad or untrusted checkpoint, bad arguments; all but the
+ground truth checked before the model is loaded); 1 an unexpected internal error. Errors print
+one line on stderr; ``--debug`` shows the traceback. Checkpoints load as in
+:mod:`lightning_canon.predict` (``weights_only=True``; ``--trust-checkpoint`` for files that
+need full unpickling).
 """
 
 from __future__ import annotations
@@ -67,6 +69,9 @@ from lightning_canon.predict import (
     EXIT_OK,
     InputError,
     LoadedCheckpoint,
+    check_crop_size,
+    check_device,
+    check_output_folder,
     load_checkpoint,
     run_guarded,
 )
@@ -132,6 +137,29 @@ def resolve_shards(spec: str, role: str = "data", split: str | None = None) -> l
         return expand_shards(spec)
     except FileNotFoundError as exn:
         raise InputError(f"{flag}: {exn}") from None
+
+
+def check_shards_safe(shards: Sequence[str], flag: str = "--data") -> None:
+    """Raise :class:`InputError` if a shard has a member that decoding would refuse.
+
+    Reads the tar headers only (no member data): a pickle or unknown member type (see
+    :func:`lightning_canon.data.schema.check_member_safe`) stops the run before the model is
+    loaded. Unreadable shards are left to the reader, which skips their bad samples.
+    """
+    from lightning_canon.data import schema
+
+    for shard in shards:
+        try:
+            with tarfile.open(shard) as tar:
+                for member in tar:
+                    # webdataset's grouping: key up to the first dot of the base name.
+                    suffix = member.name.rsplit("/", 1)[-1].partition(".")[2]
+                    if member.isfile() and suffix:
+                        schema.check_member_safe(suffix)
+        except schema.UnsafeShardError as exn:
+            raise InputError(f"{flag} {shard}: {exn}") from None
+        except (OSError, tarfile.TarError):
+            continue
 
 
 def _count_views(shards: Sequence[str], limit: int | None) -> int | None:
@@ -632,10 +660,15 @@ def evaluate(
         raise InputError(f"--batch-size must be >= 1, got {batch_size}")
     if mask_threshold is not None and not 0.0 <= mask_threshold < 1.0:
         raise InputError(f"--mask-threshold must be in [0, 1), got {mask_threshold}")
+    check_crop_size(crop_size)
+    if not isinstance(ckpt, LoadedCheckpoint):
+        check_device(device)
     data_shards = resolve_shards(data, "data", split)
     mapping_shards = resolve_shards(mapping_from, "mapping") if mapping_from else None
-    if out is not None and Path(out).exists() and not Path(out).is_dir():
-        raise InputError(f"--out {out} exists and is not a folder")
+    check_shards_safe(data_shards, "--data")
+    check_shards_safe(mapping_shards or [], "--mapping-from")
+    if out is not None:
+        check_output_folder(out)
     checkpoint = (
         ckpt
         if isinstance(ckpt, LoadedCheckpoint)

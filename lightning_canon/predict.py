@@ -26,12 +26,18 @@ biases the translation; the rotation is fairly robust to it.
 Outputs per image in ``--out``: ``<stem>.pose.json`` (R, t up to scale, confidence, inliers,
 ``ok``; ``"status": "no_pose"`` with a reason when no object or no pose was found) and
 ``<stem>.overlay.png`` (left: the image with the predicted cube axes, x red, y green, z blue;
-right: the correspondence colour map, vertex xyz -> RGB, on the object pixels).
+right: the correspondence colour map, vertex xyz -> RGB, on the object pixels). ``<stem>`` is
+the image's file stem; images whose stems collide (``x/d/a.png`` and ``y/d/a.png``) are named
+by as many parent folders as tell them apart (``x_d_a``, ``y_d_a``), then by their extension,
+then by their position on the command line, so no output of a run overwrites another. An image
+given twice is a bad input.
 
 Exit codes: 0 every image has a pose; 3 at least one image has no pose (its JSON says why);
 2 bad input (missing or unreadable file, non-image, zero-size, too small (< 8 px a side) or
 too large image, mask of the wrong size, box outside the image, malformed ``--K``/``--bbox``,
-a checkpoint that is not a lightning_canon one, is corrupt, or needs ``--trust-checkpoint``);
+an ``--out`` that cannot be written, a ``--crop-size`` the network cannot take, a ``--device``
+that is unknown or absent, a checkpoint that is not a lightning_canon one, is corrupt, or needs
+``--trust-checkpoint``; the arguments are checked before the model is loaded);
 1 an unexpected internal error.
 Errors print one line on stderr; ``--debug`` shows the traceback instead.
 
@@ -51,6 +57,7 @@ import json
 import math
 import pickle
 import sys
+import tempfile
 import warnings
 import zipfile
 from collections.abc import Callable, Sequence
@@ -71,6 +78,8 @@ __all__ = [
     "IMAGE_EXTENSIONS",
     "Crop",
     "InputError",
+    "check_device",
+    "check_output_folder",
     "LoadedCheckpoint",
     "crop_for_network",
     "default_intrinsics",
@@ -287,6 +296,11 @@ def load_checkpoint(
             )
     except Exception as exn:
         raise InputError(f"could not rebuild the model from {path} ({_one_line(exn)})") from exn
+    patch = int(getattr(module.net.backbone, "patch_size", 1))
+    if size % patch:
+        raise InputError(
+            f"crop size {size} ({source}) is not a multiple of the network's patch size {patch}"
+        )
     module = module.to(device).eval()
     return LoadedCheckpoint(
         module=module,
@@ -806,6 +820,46 @@ def _json_result(
     }
 
 
+# ------------------------------------------------------------------------------- arguments
+def check_device(device: str) -> str:
+    """Raise :class:`InputError` unless ``device`` names a torch device present here.
+
+    An empty tensor is placed on it: that needs the device's runtime (CUDA, MPS, ...), not a
+    model, so ``cuda`` on a machine without CUDA fails here, before anything is loaded.
+    """
+    import torch
+
+    try:
+        torch.empty(0, device=torch.device(device))
+    except (RuntimeError, AssertionError, ValueError, TypeError) as exn:
+        raise InputError(f"--device {device!r} is not usable here ({_one_line(exn)})") from None
+    return device
+
+
+def check_output_folder(out: str | Path, flag: str = "--out") -> Path:
+    """Raise :class:`InputError` unless ``out`` is, or can be made, a writable folder.
+
+    Nothing is created: the nearest existing folder on the way to ``out`` must be a folder in
+    which a (nameless, at once removed) temporary file can be made.
+    """
+    out = Path(out)
+    existing = next((p for p in (out, *out.parents) if p.exists()), Path.cwd())
+    if not existing.is_dir():
+        raise InputError(f"{flag} {out}: {existing} exists and is not a folder")
+    try:
+        with tempfile.TemporaryFile(dir=existing):
+            pass
+    except OSError as exn:
+        raise InputError(f"{flag} {out}: cannot write in {existing} ({exn.strerror})") from None
+    return out
+
+
+def check_crop_size(crop_size: int | None) -> None:
+    """Raise :class:`InputError` for a ``--crop-size`` below the smallest image side."""
+    if crop_size is not None and crop_size < MIN_IMAGE_SIDE:
+        raise InputError(f"--crop-size must be >= {MIN_IMAGE_SIDE}, got {crop_size}")
+
+
 # --------------------------------------------------------------------------------------- CLI
 def _one_line(exn: BaseException) -> str:
     text = " ".join(str(exn).split())
@@ -949,24 +1003,71 @@ def _collect_inputs(inputs: Sequence[str], mask: str | None) -> list[tuple[Path,
 
 
 def _output_stems(paths: Sequence[Path]) -> list[str]:
-    stems = [p.stem for p in paths]
-    if len(set(stems)) == len(stems):
-        return stems
-    return [f"{p.parent.name}_{p.name}".replace(".", "_") for p in paths]
+    """Output name stems, distinct (also case-insensitively) for distinct images.
+
+    Each image gets its file stem. A group of images sharing a stem is named by its extension
+    and by as many parent folders as tell the group apart (``a_png``/``a_jpg``, then
+    ``d_a``, ``x_d_a``, ...); a name still shared with another image after that gets its
+    position in ``paths`` appended. The same command line always gives the same names.
+
+    Raises:
+        InputError: the same image is given twice.
+    """
+    resolved = [p.resolve() for p in paths]
+    seen: dict[Path, Path] = {}
+    for given, real in zip(paths, resolved, strict=True):
+        if real in seen:
+            raise InputError(f"image given twice: {seen[real]} and {given}")
+        seen[real] = given
+
+    def name(path: Path, depth: int, extension: bool) -> str:
+        folders = [part for part in path.parent.parts if part != path.anchor]
+        stem = f"{path.stem}_{path.suffix.lstrip('.')}" if extension else path.stem
+        return "_".join([*folders[len(folders) - depth :], stem])
+
+    def distinct(names: Sequence[str]) -> bool:
+        return len({n.casefold() for n in names}) == len(names)
+
+    stems = [p.stem for p in resolved]
+    groups: dict[str, list[int]] = {}
+    for i, stem in enumerate(stems):
+        groups.setdefault(stem.casefold(), []).append(i)
+    for group in groups.values():
+        if len(group) < 2:
+            continue
+        deepest = max(len(resolved[i].parent.parts) for i in group)
+        for depth in range(deepest + 1):
+            names = [name(resolved[i], depth, ext) for i in group for ext in (False, True)]
+            by_folder, with_ext = names[0::2], names[1::2]
+            if depth > 0 and distinct(by_folder):
+                names = by_folder
+                break
+            if distinct(with_ext):
+                names = with_ext
+                break
+        for i, n in zip(group, names, strict=True):
+            stems[i] = n
+    while not distinct(stems):  # names of different groups that happen to meet
+        counts: dict[str, int] = {}
+        for s in stems:
+            counts[s.casefold()] = counts.get(s.casefold(), 0) + 1
+        stems = [s if counts[s.casefold()] == 1 else f"{s}_{i}" for i, s in enumerate(stems)]
+    return stems
 
 
 def run_cli(args: argparse.Namespace) -> int:
     """Run the parsed command line; returns the exit code (raises InputError on bad input)."""
     from PIL import Image
 
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"--out {out} exists and is not a folder")
+    out = check_output_folder(args.out)
     if args.max_pixels < 1:
         raise InputError(f"--max-pixels must be >= 1, got {args.max_pixels}")
+    check_crop_size(args.crop_size)
+    check_device(args.device)
     box = parse_bbox(args.bbox) if args.bbox else None
     K_given = parse_intrinsics(args.intrinsics) if args.intrinsics else None
     pairs = _collect_inputs(args.inputs, args.mask)
+    stems = _output_stems([p for p, _ in pairs])
 
     def prepare(image_path: Path, mask_path: Path | None):
         loaded = load_image(image_path, args.max_pixels)
@@ -998,7 +1099,6 @@ def run_cli(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
 
     no_pose = bad = 0
-    stems = _output_stems([p for p, _ in pairs])
     for (image_path, mask_path), stem in zip(pairs, stems, strict=True):
         try:
             loaded, mask, image_box = first if first is not None else prepare(image_path, mask_path)

@@ -188,3 +188,172 @@ def test_benchmark_root_without_entries_is_a_user_error(tmp_path):
     with pytest.raises(benchmarks.BenchmarkInputError, match="--root"):
         benchmarks.convert("pascal3d", root, tmp_path / "out", show_progress=False)
     assert not (tmp_path / "out").exists()
+
+
+# ------------------------------------------------------------------------- predict, evaluate
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    import inference_helpers
+
+    return inference_helpers.make_checkpoint(tmp_path_factory.mktemp("outputs_ckpt") / "run")
+
+
+def _image(path: Path, seed: int) -> Path:
+    import numpy as np
+    from PIL import Image
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rgb = np.random.default_rng(seed).integers(0, 255, (40, 48, 3), dtype=np.uint8)
+    Image.fromarray(rgb).save(path)
+    return path
+
+
+def test_predict_output_names_never_collide(tiny_checkpoint, tmp_path, capsys):
+    from lightning_canon import predict
+
+    images = [
+        _image(tmp_path / "x" / "d" / "a.png", 0),
+        _image(tmp_path / "y" / "d" / "a.png", 1),
+        _image(tmp_path / "y" / "d" / "a.jpg", 2),
+        _image(tmp_path / "d_a.png", 3),
+    ]
+    out = tmp_path / "out"
+    argv = ["--ckpt", str(tiny_checkpoint), *map(str, images), "--out", str(out)]
+    assert predict.main(argv) in (predict.EXIT_OK, predict.EXIT_NO_POSE)
+    records = [json.loads(p.read_text()) for p in sorted(out.glob("*.pose.json"))]
+    assert sorted(r["image"] for r in records) == sorted(str(p) for p in images)
+    assert len(list(out.glob("*.overlay.png"))) == len(images)
+    # The same command line gives the same names.
+    assert predict._output_stems(images) == predict._output_stems(list(images))
+    assert len({s.casefold() for s in predict._output_stems(images)}) == len(images)
+
+
+def test_predict_names_parent_folders_that_tell_images_apart():
+    from lightning_canon.predict import _output_stems
+
+    assert _output_stems([Path("/r/x/d/a.png"), Path("/r/y/d/a.png")]) == ["x_d_a", "y_d_a"]
+    assert _output_stems([Path("/r/d/a.png"), Path("/r/d/a.jpg")]) == ["a_png", "a_jpg"]
+    assert _output_stems([Path("/r/A.png"), Path("/s/a.png")]) == ["r_A", "s_a"]
+    names = _output_stems([Path("/r/x/d/a.png"), Path("/r/y/d/a.png"), Path("/r/x_d_a.png")])
+    assert len(set(names)) == 3
+
+
+def test_predict_refuses_an_image_given_twice(tiny_checkpoint, tmp_path, capsys):
+    from lightning_canon import predict
+
+    image = _image(tmp_path / "a.png", 0)
+    argv = ["--ckpt", str(tiny_checkpoint), str(image), str(tmp_path / "." / "a.png")]
+    code = predict.main([*argv, "--out", str(tmp_path / "out")])
+    assert code == predict.EXIT_BAD_INPUT
+    assert "given twice" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def _unloadable_checkpoint(tmp_path: Path) -> Path:
+    """A checkpoint that fails to load: an error about it means the model load was reached."""
+    path = tmp_path / "not_reached.ckpt"
+    path.write_bytes(b"never read")
+    return path
+
+
+def _unwritable_outs(tmp_path: Path) -> list[Path]:
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    outs = [a_file, a_file / "sub"]
+    if Path("/proc/self").is_dir():  # nobody, root included, can make a folder in /proc
+        outs.append(Path("/proc/lightning_canon_out"))
+    if hasattr(os, "geteuid") and os.geteuid() != 0:
+        locked = tmp_path / "locked"
+        locked.mkdir(mode=0o500)
+        outs.append(locked / "out")
+    return outs
+
+
+def test_predict_argument_errors_exit_2_before_the_model_loads(tmp_path, capsys):
+    import torch
+
+    from lightning_canon import predict
+
+    image = _image(tmp_path / "a.png", 0)
+    ckpt = _unloadable_checkpoint(tmp_path)
+    base = ["--ckpt", str(ckpt), str(image)]
+    cases = [[*base, "--out", str(out)] for out in _unwritable_outs(tmp_path)]
+    good_out = ["--out", str(tmp_path / "out")]
+    cases += [[*base, *good_out, "--crop-size", "4"], [*base, *good_out, "--device", "bogus"]]
+    if not torch.cuda.is_available():
+        cases.append([*base, *good_out, "--device", "cuda"])
+    for argv in cases:
+        proc = _in_process(predict.main, argv, capsys)
+        line = _one_line_exit_2(proc, "error:")
+        assert str(ckpt) not in line, (argv, line)  # refused before the checkpoint is read
+    assert not (tmp_path / "out").exists()
+
+
+def test_predict_crop_size_the_network_cannot_take_is_exit_2(tiny_checkpoint, tmp_path, capsys):
+    from lightning_canon import predict
+
+    image = _image(tmp_path / "a.png", 0)
+    argv = ["--ckpt", str(tiny_checkpoint), str(image), "--out", str(tmp_path / "out")]
+    line = _one_line_exit_2(_in_process(predict.main, [*argv, "--crop-size", "13"], capsys))
+    assert "patch size" in line and "13" in line
+    assert not (tmp_path / "out").exists()
+
+
+def test_predict_unwritable_out_through_the_entry_point(tmp_path):
+    image = _image(tmp_path / "a.png", 0)
+    ckpt = _unloadable_checkpoint(tmp_path)
+    out = tmp_path / "a_file" / "sub"
+    (tmp_path / "a_file").write_text("x")
+    proc = _run("-m", "lightning_canon.predict", "--ckpt", str(ckpt), str(image), "--out", str(out))
+    assert "not a folder" in _one_line_exit_2(proc, "--out")
+
+
+def _pickle_shard(folder: Path) -> Path:
+    """A copy of a good evaluation shard with one extra ``.pickle`` member."""
+    import io
+    import tarfile
+
+    import inference_helpers
+
+    data = inference_helpers.make_shards(folder / "clean", sequences=2, frames=1, size=32)
+    clean = sorted(Path(data).glob("*.tar"))[0]
+    bad = folder / "bad" / "test-000000.tar"
+    bad.parent.mkdir(parents=True)
+    with tarfile.open(clean) as src, tarfile.open(bad, "w") as dst:
+        members = [(m, src.extractfile(m).read()) for m in src if m.isfile()]
+        for member, payload in members:
+            dst.addfile(member, io.BytesIO(payload))
+        key = members[0][0].name.partition(".")[0]
+        evil = tarfile.TarInfo(f"{key}.extra.pickle")
+        payload = b"\x80\x04\x95\x00\x00\x00\x00\x00\x00\x00\x00."
+        evil.size = len(payload)
+        dst.addfile(evil, io.BytesIO(payload))
+    return bad
+
+
+def test_evaluate_refuses_a_pickle_member_before_the_model_loads(tiny_checkpoint, tmp_path, capsys):
+    from lightning_canon import evaluate
+
+    bad = _pickle_shard(tmp_path)
+    out = tmp_path / "report"
+    for ckpt in (_unloadable_checkpoint(tmp_path), tiny_checkpoint):
+        argv = ["--ckpt", str(ckpt), "--data", str(bad), "--out", str(out), "--no-progress"]
+        line = _one_line_exit_2(_in_process(evaluate.main, argv, capsys), "pickle")
+        assert str(ckpt) not in line
+    assert not out.exists()
+
+
+def test_evaluate_argument_errors_exit_2_before_the_model_loads(tmp_path, capsys):
+    import inference_helpers
+
+    from lightning_canon import evaluate
+
+    data = inference_helpers.make_shards(tmp_path / "data", sequences=2, frames=1, size=32)
+    ckpt = _unloadable_checkpoint(tmp_path)
+    base = ["--ckpt", str(ckpt), "--data", str(data), "--no-progress"]
+    good_out = ["--out", str(tmp_path / "report")]
+    cases = [[*base, "--out", str(out)] for out in _unwritable_outs(tmp_path)]
+    cases += [[*base, *good_out, "--device", "bogus"], [*base, *good_out, "--crop-size", "0"]]
+    for argv in cases:
+        line = _one_line_exit_2(_in_process(evaluate.main, argv, capsys), "error:")
+        assert str(ckpt) not in line, (argv, line)
