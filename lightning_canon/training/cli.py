@@ -11,7 +11,10 @@ Usage::
 Configs are parsed in jsonargparse's ``omegaconf+`` mode: ``${...}`` interpolations (and
 ``${oc.env:VAR}``) are resolved after all ``--config`` files and command-line overrides are
 merged, so an ablation file can change a value that the base interpolates. Every run folder
-(``<logger save_dir>/<name>/version_N/``) receives the resolved ``config.yaml``.
+(``<logger save_dir>/<name>/version_N/``) receives the resolved ``config.yaml``. A run claims
+its version atomically (:func:`~lightning_canon.training.run_folder.claim_run_folder`), so runs
+started together never share a folder, and its loggers, checkpoints and W&B files all live in
+that one folder.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from lightning.pytorch import LightningDataModule
 from lightning.pytorch.cli import LightningCLI
 
 from lightning_canon.training.module import CanonModule
+from lightning_canon.training.run_folder import claim_run_folder
 
 __all__ = ["SUBCOMMANDS", "CanonCLI", "main"]
 
@@ -39,6 +43,11 @@ def parser_kwargs() -> dict[str, Any]:
 
 class CanonCLI(LightningCLI):
     """LightningCLI for :class:`CanonModule` (or a subclass) and any LightningDataModule."""
+
+    def after_instantiate_classes(self) -> None:
+        # Only a run writes: parsing alone (run=False) claims no folder.
+        if self.subcommand is not None:
+            claim_run_folder(self.trainer)
 
 
 def main(args: Sequence[str] | None = None, run: bool = True) -> CanonCLI:

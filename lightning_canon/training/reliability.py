@@ -5,10 +5,10 @@
 * :class:`NonFiniteGuard` skips an optimiser step whose loss or gradients are not finite, on every
   rank alike, counts it as ``train/nonfinite_skipped`` and stops the run after ``max_consecutive``
   such steps in a row with :class:`NonFiniteError`.
-* :class:`AtomicCheckpointIO` writes a checkpoint to a hidden temporary file in the target folder,
-  fsyncs it and renames it over the target, so a crash or ``SIGKILL`` during a save never leaves
-  a truncated checkpoint; it loads checkpoints with ``torch.load(weights_only=True)`` unless told
-  to trust them.
+* :class:`AtomicCheckpointIO` writes a checkpoint to a hidden temporary file in the target folder
+  (a name of its own per save), fsyncs it and renames it over the target, so a crash or
+  ``SIGKILL`` during a save never leaves a truncated checkpoint; it loads checkpoints with
+  ``torch.load(weights_only=True)`` unless told to trust them.
 
 See ``docs/reliability.md`` for the fault matrix and the YAML that enables them.
 """
@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import os
 import pickle
+import re
+import secrets
 from pathlib import Path
 from typing import Any
 
@@ -219,14 +221,40 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
+def _process_alive(pid: int) -> bool:
+    if os.name != "posix":  # no signal-0 probe: keep the file
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
+
+
+def _remove_stale_partials(target: Path) -> None:
+    """Remove ``.<name>[.<pid>.<random>].partial`` files of ``target`` whose writer is gone."""
+    pattern = re.compile(rf"\.{re.escape(target.name)}(?:\.(\d+)\.[0-9a-f]+)?\.partial")
+    for path in target.parent.iterdir():
+        match = pattern.fullmatch(path.name)
+        if match is None:
+            continue
+        pid = match.group(1)
+        if pid is None or (int(pid) != os.getpid() and not _process_alive(int(pid))):
+            path.unlink(missing_ok=True)
+
+
 class AtomicCheckpointIO(TorchCheckpointIO):
     """Checkpoint I/O that never leaves a truncated checkpoint and loads without unpickling.
 
-    Save: ``torch.save`` into ``<folder>/.<name>.partial`` (same folder, so the rename cannot
-    cross file systems), ``fsync``, ``os.replace`` onto ``<folder>/<name>``, ``fsync`` the folder.
-    A crash at any point leaves the previous checkpoint intact; a stale ``.partial`` file from a
-    killed save is overwritten by the next save of that name (and never matches
-    ``--ckpt_path last``). Remote paths (``s3://`` ...) use Lightning's own writer.
+    Save: ``torch.save`` into ``<folder>/.<name>.<pid>.<random>.partial`` (same folder, so the
+    rename cannot cross file systems; created exclusively, so two processes saving the same
+    name never write one file), ``fsync``, ``os.replace`` onto ``<folder>/<name>``, ``fsync`` the
+    folder. A crash at any point leaves the previous checkpoint intact; a stale ``.partial``
+    file from a killed save (never matched by ``--ckpt_path last``) is removed by the next save
+    of that name once the process that wrote it is gone. Remote paths (``s3://`` ...) use
+    Lightning's own writer.
 
     Load (resume with ``--ckpt_path``): ``torch.load(weights_only=True)`` unless the caller asks
     otherwise or ``trust_checkpoint`` is set; a checkpoint that needs unpickling is refused with
@@ -250,9 +278,10 @@ class AtomicCheckpointIO(TorchCheckpointIO):
             return
         target = Path(str(path).removeprefix("file://"))
         target.parent.mkdir(parents=True, exist_ok=True)
-        partial = target.with_name(f".{target.name}.partial")
+        partial = target.with_name(f".{target.name}.{os.getpid()}.{secrets.token_hex(4)}.partial")
         try:
-            with open(partial, "wb") as f:
+            fd = os.open(partial, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+            with os.fdopen(fd, "wb") as f:
                 torch.save(checkpoint, f)
                 f.flush()
                 os.fsync(f.fileno())
@@ -260,6 +289,7 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         except BaseException:
             partial.unlink(missing_ok=True)
             raise
+        _remove_stale_partials(target)
         _fsync_dir(target.parent)
 
     def load_checkpoint(

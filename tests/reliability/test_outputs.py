@@ -357,3 +357,189 @@ def test_evaluate_argument_errors_exit_2_before_the_model_loads(tmp_path, capsys
     for argv in cases:
         line = _one_line_exit_2(_in_process(evaluate.main, argv, capsys), "error:")
         assert str(ckpt) not in line, (argv, line)
+
+
+# ---------------------------------------------------------------------------------- training
+def _claim_in_a_process(args):
+    from lightning_canon.training.run_folder import claim_version
+
+    root, barrier = args
+    barrier.wait()  # all processes claim at the same moment
+    return claim_version(root)
+
+
+def test_concurrent_claims_get_distinct_versions(tmp_path):
+    import multiprocessing
+
+    from lightning_canon.training.run_folder import claim_version
+
+    (tmp_path / "version_2").mkdir()
+    (tmp_path / "version_x").mkdir()
+    context = multiprocessing.get_context("fork" if os.name == "posix" else "spawn")
+    n = 6
+    with context.Manager() as manager:
+        barrier = manager.Barrier(n)
+        with context.Pool(n) as pool:
+            versions = pool.map(_claim_in_a_process, [(tmp_path, barrier)] * n)
+    assert sorted(versions) == list(range(3, 3 + n))
+    assert claim_version(tmp_path) == 3 + n
+
+
+def test_all_loggers_and_wandb_folders_use_the_claimed_run_folder(tmp_path, monkeypatch):
+    from lightning.pytorch import Trainer
+    from lightning.pytorch.loggers import CSVLogger, WandbLogger
+
+    from lightning_canon.training.run_folder import WANDB_FOLDER_VARIABLES, claim_run_folder
+
+    for variable in WANDB_FOLDER_VARIABLES:
+        monkeypatch.delenv(variable, raising=False)
+    runs = tmp_path / "runs"
+    (runs / "demo" / "version_0").mkdir(parents=True)  # an earlier run
+    loggers = [
+        CSVLogger(save_dir=runs, name="demo"),
+        CSVLogger(save_dir=runs, name="demo"),  # a second logger of the same run
+        CSVLogger(save_dir=runs, name="other", version=7),  # an explicit version is kept
+        WandbLogger(save_dir=runs / "demo", offline=True, project="p", name="demo"),
+    ]
+    trainer = Trainer(logger=loggers, enable_progress_bar=False, enable_checkpointing=False)
+    run = claim_run_folder(trainer)
+    assert run == runs / "demo" / "version_1" and run.is_dir()
+    assert loggers[0].log_dir == loggers[1].log_dir == str(run)
+    assert loggers[2].version == 7
+    assert loggers[3].save_dir == str(run) and loggers[3]._wandb_init["dir"] == str(run)
+    assert trainer.log_dir == str(run)
+    for variable, sub in WANDB_FOLDER_VARIABLES.items():
+        assert os.environ[variable] == str((run / "wandb" / sub).resolve())
+    # A second run beside it claims the next version.
+    again = Trainer(logger=CSVLogger(save_dir=runs, name="demo"), enable_progress_bar=False)
+    assert claim_run_folder(again) == runs / "demo" / "version_2"
+
+
+def test_checkpoint_partials_never_collide_and_stale_ones_are_removed(tmp_path):
+    import torch
+
+    from lightning_canon.training.reliability import AtomicCheckpointIO
+
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], text=True,
+                          capture_output=True, check=True)  # fmt: skip
+    dead = int(gone.stdout)
+    folder = tmp_path / "ckpts"
+    folder.mkdir()
+    stale = [folder / f".last.ckpt.{dead}.0badc0de.partial", folder / ".last.ckpt.partial"]
+    live = folder / f".last.ckpt.{os.getppid()}.0123abcd.partial"  # a save under way elsewhere
+    for path in [*stale, live]:
+        path.write_bytes(b"half a checkpoint")
+    before = {p.name for p in folder.iterdir()}
+    seen: list[str] = []
+    real_save = torch.save
+
+    def spy(obj, f, *args, **kwargs):  # the partial being written: the one new file
+        seen.extend(p.name for p in folder.iterdir() if p.name not in before | {"last.ckpt"})
+        real_save(obj, f, *args, **kwargs)
+
+    io = AtomicCheckpointIO()
+    torch.save = spy
+    try:
+        io.save_checkpoint({"global_step": 1}, folder / "last.ckpt")
+        io.save_checkpoint({"global_step": 2}, folder / "last.ckpt")
+    finally:
+        torch.save = real_save
+    assert sorted(p.name for p in folder.iterdir()) == sorted(["last.ckpt", live.name])
+    assert io.load_checkpoint(folder / "last.ckpt")["global_step"] == 2
+    assert len(seen) == 2 and seen[0] != seen[1]  # a fresh partial name per save
+    assert all(name.startswith(f".last.ckpt.{os.getpid()}.") for name in seen)
+
+
+def _training_overrides(root: Path, data: Path, synthetic_args: dict) -> dict:
+    from training_helpers import tiny_model_override
+
+    return {
+        "trainer": {
+            "max_steps": 3,
+            "log_every_n_steps": 1,
+            "enable_progress_bar": False,
+            "enable_model_summary": False,
+            "logger": [
+                {
+                    "class_path": "lightning.pytorch.loggers.CSVLogger",
+                    "init_args": {"save_dir": str(root / "runs"), "name": "tiny"},
+                },
+                {
+                    "class_path": "lightning.pytorch.loggers.WandbLogger",
+                    "init_args": {
+                        "offline": True,
+                        "save_dir": str(root / "runs" / "tiny"),
+                        "project": "lightning_canon",
+                        "name": "tiny",
+                    },
+                },
+            ],
+        },
+        "model": tiny_model_override(mesh_depth=1),
+        "data": {
+            "init_args": {
+                "train_shards": f"{data}/train-*.tar",
+                "val_shards": f"{data}/val-*.tar",
+                "mapping_shards": f"{data}/train-*.tar",
+                "heldout_shards": f"{data}/heldout-*.tar",
+                "groups_per_batch": 2,
+                "views_per_group": 2,
+                "crop_size": 32,
+                "num_workers": 0,
+                "epoch_groups": 4,
+                "max_eval_groups": 2,
+                "synthetic": synthetic_args,
+            }
+        },
+    }
+
+
+@pytest.mark.slow
+def test_two_trainings_started_together_get_their_own_run_folders(tmp_path):
+    import csv
+
+    import torch
+    import yaml
+
+    root = tmp_path
+    data = root / "data"
+    synthetic_args = {
+        "out_dir": str(data), "sequences": 12, "frames_per_sequence": 3, "image_size": 48,
+        "seed": 0, "val_fraction": 0.2, "workers": 1, "progress": False,
+    }  # fmt: skip
+    synthetic.generate_dataset(**synthetic_args)  # ready, so neither run regenerates it
+    config = root / "tiny.yaml"
+    config.write_text(yaml.safe_dump(_training_overrides(root, data, synthetic_args)))
+    home = root / "home"
+    home.mkdir()
+    env = {k: v for k, v in _env(HOME=str(home)).items() if not k.startswith(("WANDB_", "XDG_"))}
+    base = [sys.executable, str(REPO / "train.py"), "fit", "--config",
+            str(REPO / "configs" / "demo.yaml"), "--config", str(config)]  # fmt: skip
+    procs = [
+        subprocess.Popen([*base, "--trainer.max_steps", str(steps)], cwd=REPO, env=env,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        for steps in (3, 4)
+    ]  # fmt: skip
+    for proc in procs:
+        _, err = proc.communicate(timeout=600)
+        assert proc.returncode == 0, err[-4000:]
+
+    tiny = root / "runs" / "tiny"
+    assert sorted(p.name for p in tiny.iterdir()) == ["version_0", "version_1"]
+    steps_seen = set()
+    for run in sorted(tiny.iterdir()):
+        max_steps = yaml.safe_load((run / "config.yaml").read_text())["trainer"]["max_steps"]
+        ckpt = torch.load(run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+        assert ckpt["global_step"] == max_steps, run
+        with open(run / "metrics.csv") as f:
+            logged = [int(r["step"]) for r in csv.DictReader(f) if r["step"]]
+        assert max(logged) == max_steps - 1, (run, logged)
+        assert len(list((run / "wandb").glob("offline-run-*"))) == 1, run
+        assert not list((run / "checkpoints").glob(".*.partial"))
+        steps_seen.add(max_steps)
+    assert steps_seen == {3, 4}
+    # W&B wrote nothing outside the run folders (its debug logs went to <run>/wandb/cache).
+    assert not [p for p in home.rglob("*") if "wandb" in str(p.relative_to(home))], sorted(
+        str(p) for p in home.rglob("*")
+    )
+    assert any((tiny / "version_0" / "wandb" / "cache").rglob("*.log"))
