@@ -78,6 +78,7 @@ __all__ = [
     "IMAGE_EXTENSIONS",
     "Crop",
     "InputError",
+    "check_crop_size",
     "check_device",
     "check_output_folder",
     "LoadedCheckpoint",
