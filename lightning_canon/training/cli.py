@@ -11,7 +11,10 @@ Usage::
 Configs are parsed in jsonargparse's ``omegaconf+`` mode: ``${...}`` interpolations (and
 ``${oc.env:VAR}``) are resolved after all ``--config`` files and command-line overrides are
 merged, so an ablation file can change a value that the base interpolates. Every run folder
-(``<logger save_dir>/<name>/version_N/``) receives the resolved ``config.yaml``.
+(``<logger save_dir>/<name>/version_N/``) receives the resolved ``config.yaml``. A run claims
+its version atomically (:func:`~lightning_canon.training.run_folder.claim_run_folder`), so runs
+started together never share a folder, and its loggers, checkpoints and W&B files all live in
+that one folder.
 
 Configs, overrides and the hyperparameters of ``--ckpt_path`` may only name the classes and
 functions of :mod:`lightning_canon.allowlist`; any other name is refused before it is imported
@@ -35,6 +38,7 @@ from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
 from lightning_canon import allowlist
 from lightning_canon.training.module import CanonModule
+from lightning_canon.training.run_folder import claim_run_folder
 
 __all__ = ["SUBCOMMANDS", "CanonArgumentParser", "CanonCLI", "UnusableCheckpointError", "main"]
 
@@ -110,6 +114,11 @@ class CanonCLI(LightningCLI):
         ckpt_path = self.config[subcommand].get("ckpt_path") if subcommand else None
         if ckpt_path and Path(ckpt_path).is_file():
             _check_resumable(ckpt_path)
+
+    def after_instantiate_classes(self) -> None:
+        # Only a run writes: parsing alone (run=False) claims no folder.
+        if self.subcommand is not None:
+            claim_run_folder(self.trainer)
 
 
 def main(args: Sequence[str] | None = None, run: bool = True) -> CanonCLI:
