@@ -320,11 +320,11 @@ def _alignment_rotation(
     """Column-vector ``R_seq_src`` from the stored row-vector ``R_a`` (or None: PCA)."""
     if not use_alignment:
         return np.eye(3), "none"
-    if seq.alignment_rotation is None:
+    if seq.alignment_R is None:
         return None, "pca"
-    R = seq.alignment_rotation.T  # x_aligned = s * (R_a.T @ x + T_a)
+    R = seq.alignment_R.T  # x_aligned = s * (R_a.T @ x + T_a)
     if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
-        raise SequenceFault("bad_annotation", "alignment_rotation is not a rotation")
+        raise SequenceFault("bad_annotation", "_alignment_R is not a rotation")
     u, _, vt = np.linalg.svd(R)  # re-orthonormalise float32 storage noise
     return u @ vt, "stored"
 

@@ -1,17 +1,28 @@
 """Reader of the on-disk uCO3D layout, and the one camera adapter out of its conventions.
 
-Layout (DESIGN section 9; facebookresearch/uco3d ``orm_types.py``, ``uco3d_dataset.py``)::
+Layout, as defined by its owner (facebookresearch/uco3d: ``uco3d/dataset_utils/orm_types.py``,
+``orm_utils.py``, ``uco3d_dataset.py``, ``uco3d_frame_data_builder.py`` and the README)::
 
     ROOT/metadata.sqlite                    tables frame_annots, sequence_annots
-    ROOT/set_lists/set_lists_<name>.sqlite  table set_lists(sequence_name, frame_number, subset)
+    ROOT/set_lists/set_lists_<name>.sqlite  table set_lists(frame_number, sequence_name, subset)
     ROOT/<super_category>/<category>/<sequence>/rgb_video.mp4
                                                mask_video.mkv
                                                segmented_point_cloud.ply
 
-* Array columns are blobs of ``struct``-packed values in native (little-endian on every machine
-  uCO3D was exported on) byte order: ``float`` columns are float32 (``"f"``), ``int`` columns are
-  int32 (``"i"``); e.g. ``_viewpoint_R`` is 9 float32 row-major, ``_image_size`` is 2 int32
-  ``(H, W)``. A blob of float64 of the right count is accepted too.
+* The columns read here (all others are left alone) are, in ``frame_annots``:
+  ``sequence_name, frame_number, frame_timestamp, _image_size, _mask_mass, _viewpoint_R,
+  _viewpoint_T, _viewpoint_focal_length, _viewpoint_principal_point,
+  _viewpoint_colmap_distortion_coeffs``; in ``sequence_annots``: ``sequence_name, category,
+  super_category, _video_path, _mask_video_path, _segmented_point_cloud_path, _alignment_R,
+  _alignment_T, _alignment_scale``. :class:`UCO3DMetadata` checks that they all exist when it
+  opens the file: a missing table or column is a :class:`MetadataError` (the whole dataset is
+  unreadable), never a per-sequence fault.
+* Array columns are the owner's ``TupleTypeFactory`` blobs: ``struct``-packed values in native
+  byte order (little-endian on every machine uCO3D was exported on), ``float`` columns float32
+  (``"f"``), ``int`` columns int32 (``"i"``), matrices row-major: ``_viewpoint_R`` and
+  ``_alignment_R`` are 9 float32, ``_viewpoint_T`` / ``_alignment_T`` 3, focal length and
+  principal point 2, the distortion 12, ``_image_size`` 2 int32 ``(H, W)``. A blob of another
+  length is a ``bad_annotation`` of its sequence.
 * Cameras are PyTorch3D row-vector cameras in isotropic NDC: ``X_cam = X_world @ R + T`` with
   +X left, +Y up, +Z forward; ``focal_length`` and ``principal_point`` in NDC units of the
   shorter image side. :func:`pytorch3d_ndc_to_opencv` is the only place converted from.
@@ -19,17 +30,19 @@ Layout (DESIGN section 9; facebookresearch/uco3d ``orm_types.py``, ``uco3d_datas
   so they are OpenCV's 12-vector of the rational + thin-prism model in OpenCV's order
   ``(k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4)`` (not ``k1..k6, p1, p2``), relative to the
   pinhole intrinsics of the original frame.
-* ``alignment_rotation`` / ``_translation`` / ``_scale`` (per sequence) map the reconstruction to
-  the dataset's object-centric frame, row-vector form: ``X_aligned = s * (X @ R_a + T_a)``;
-  with column vectors that is ``x_aligned = s * (R_a.T @ x + T_a)``.
-* Frames live in the videos only; a frame is the video frame at ``frame_timestamp`` seconds
-  (``cv2.CAP_PROP_POS_MSEC`` seek, as the uCO3D loader does). The mask video holds the
-  foreground probability times 255 in every channel.
+* ``_alignment_R`` / ``_alignment_T`` / ``_alignment_scale`` (per sequence) map the
+  reconstruction to the dataset's object-centric frame, row-vector form:
+  ``X_aligned = s * (X @ R_a + T_a)``; with column vectors ``x_aligned = s * (R_a.T @ x + T_a)``.
+  ``R_a`` and ``T_a`` may be NULL (no alignment); ``_alignment_scale`` is NOT NULL.
+* Frames live in the videos only; a frame is the video frame shown at ``frame_timestamp``
+  seconds (the uCO3D loader seeks it with ``cv2.CAP_PROP_POS_MSEC``). :class:`VideoReader`
+  decodes each video once, front to back, and keeps the frames asked for. The mask video holds
+  the foreground probability times 255 in every channel.
 
-Pixel convention here is the project's (DESIGN section 3): continuous coordinates, pixel centres
-at integer + 0.5. PyTorch3D NDC and COLMAP agree with it; OpenCV's image functions put pixel
-centres on integers, so intrinsics are shifted by half a pixel on the way into ``cv2`` (the
-uCO3D loader skips that shift, a 0.5 px error).
+Pixel convention here is the project's: continuous coordinates, pixel centres at integer + 0.5.
+PyTorch3D NDC and COLMAP agree with it; OpenCV's image functions put pixel centres on integers,
+so intrinsics are shifted by half a pixel on the way into ``cv2`` (the uCO3D loader skips that
+shift, a 0.5 px error).
 """
 
 from __future__ import annotations
@@ -49,7 +62,11 @@ __all__ = [
     "FRAME_TABLE",
     "SEQUENCE_TABLE",
     "SET_LISTS_TABLE",
+    "FRAME_COLUMNS",
+    "SEQUENCE_COLUMNS",
+    "SET_LIST_COLUMNS",
     "FrameAnnotation",
+    "MetadataError",
     "SequenceAnnotation",
     "SequenceFault",
     "SetListIndex",
@@ -61,6 +78,8 @@ __all__ = [
     "opencv_to_pytorch3d_ndc",
     "pytorch3d_ndc_to_opencv",
     "read_ply_points",
+    "check_columns",
+    "check_set_list",
     "safe_join",
     "set_list_path",
     "undistort_pixels",
@@ -73,7 +92,8 @@ SEQUENCE_TABLE = "sequence_annots"
 SET_LISTS_TABLE = "set_lists"
 DISTORTION_ORDER = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4")
 
-_FRAME_COLUMNS = (
+FRAME_COLUMNS = (
+    "sequence_name",
     "frame_number",
     "frame_timestamp",
     "_image_size",
@@ -85,17 +105,23 @@ _FRAME_COLUMNS = (
     "_viewpoint_colmap_distortion_coeffs",
     "_viewpoint_intrinsics_format",
 )
-_SEQUENCE_COLUMNS = (
+SEQUENCE_COLUMNS = (
     "sequence_name",
     "category",
     "super_category",
     "_video_path",
     "_mask_video_path",
     "_segmented_point_cloud_path",
-    "alignment_rotation",
-    "alignment_translation",
-    "alignment_scale",
+    "_alignment_R",
+    "_alignment_T",
+    "_alignment_scale",
 )
+SET_LIST_COLUMNS = ("sequence_name", "frame_number", "subset")
+
+
+class MetadataError(Exception):
+    """The metadata or a set list is unreadable as a whole (a missing table or column, a broken
+    sqlite file): nothing can be converted, so the converter stops instead of skipping."""
 
 
 class SequenceFault(Exception):
@@ -117,29 +143,27 @@ class SequenceFault(Exception):
 
 
 def decode_blob(blob: bytes | None, count: int, kind: str = "f") -> np.ndarray | None:
-    """Unpack a uCO3D array blob into a flat float64/int64 array of ``count`` values.
+    """Unpack an array blob of uCO3D's ``TupleTypeFactory`` into a flat array of ``count`` values.
 
     Args:
         blob: the column value (``None`` for SQL NULL).
         count: expected number of values (9 for a 3x3 rotation, 12 for the distortion, ...).
-        kind: ``"f"`` for float columns, ``"i"`` for int columns.
+        kind: ``"f"`` (float32) for float columns, ``"i"`` (int32) for int columns.
 
     Returns:
         ``None`` for NULL, else the values (float64 for ``"f"``, int64 for ``"i"``).
 
     Raises:
-        SequenceFault: the blob has neither 4 nor 8 bytes per value.
+        SequenceFault: ``bad_annotation`` if the blob is not ``4 * count`` bytes.
     """
     if blob is None:
         return None
+    if not isinstance(blob, (bytes, bytearray, memoryview)):
+        raise SequenceFault("bad_annotation", f"expected a blob of {count} values, got {blob!r}")
     blob = bytes(blob)
-    if len(blob) == 4 * count:
-        fmt = "<" + kind * count
-    elif len(blob) == 8 * count:
-        fmt = "<" + ("d" if kind == "f" else "q") * count
-    else:
+    if len(blob) != 4 * count:
         raise SequenceFault("bad_annotation", f"blob of {len(blob)} bytes for {count} values")
-    values = struct.unpack(fmt, blob)
+    values = struct.unpack("<" + kind * count, blob)
     return np.asarray(values, dtype=np.float64 if kind == "f" else np.int64)
 
 
@@ -190,9 +214,9 @@ class SequenceAnnotation:
         category: LVIS category.
         super_category: super-category.
         video_path, mask_video_path, segmented_point_cloud_path: relative to the dataset root.
-        alignment_rotation: (3, 3) row-vector ``R_a`` or None.
-        alignment_translation: (3,) ``T_a`` or None.
-        alignment_scale: ``s`` or None.
+        alignment_R: (3, 3) row-vector ``R_a`` (``_alignment_R``) or None.
+        alignment_T: (3,) ``T_a`` (``_alignment_T``) or None.
+        alignment_scale: ``s`` (``_alignment_scale``) or None.
     """
 
     sequence_name: str
@@ -201,15 +225,35 @@ class SequenceAnnotation:
     video_path: str | None
     mask_video_path: str | None
     segmented_point_cloud_path: str | None
-    alignment_rotation: np.ndarray | None
-    alignment_translation: np.ndarray | None
+    alignment_R: np.ndarray | None
+    alignment_T: np.ndarray | None
     alignment_scale: float | None
 
 
-def _connect_read_only(path: Path) -> sqlite3.Connection:
+def _connect_read_only(path: Path, what: str) -> sqlite3.Connection:
     if not path.is_file():
-        raise FileNotFoundError(f"no such sqlite file: {path}")
-    return sqlite3.connect(f"file:{path.resolve()}?mode=ro", uri=True)
+        raise MetadataError(f"no {what} at {path}")
+    try:
+        db = sqlite3.connect(f"file:{path.resolve()}?mode=ro", uri=True)
+        db.execute("SELECT name FROM sqlite_master LIMIT 1").fetchall()
+    except sqlite3.Error as e:
+        raise MetadataError(f"{what} {path} is not a readable sqlite file: {e}") from e
+    return db
+
+
+def check_columns(
+    db: sqlite3.Connection, table: str, columns: tuple[str, ...], where: Path
+) -> None:
+    """Raise :class:`MetadataError` naming ``table`` or its columns absent from ``db``."""
+    present = {str(r[1]).lower() for r in db.execute(f"PRAGMA table_info({table})")}
+    if not present:
+        raise MetadataError(f"{where.name} has no table {table!r} (not the uCO3D schema)")
+    missing = [c for c in columns if c.lower() not in present]
+    if missing:
+        raise MetadataError(
+            f"{where.name} table {table!r} lacks column(s) {', '.join(missing)} "
+            "(not the uCO3D schema of facebookresearch/uco3d orm_types.py)"
+        )
 
 
 class UCO3DMetadata:
@@ -217,26 +261,39 @@ class UCO3DMetadata:
 
     Args:
         path: the ``metadata.sqlite`` file.
+
+    Raises:
+        MetadataError: the file is missing or unreadable, or a table or column read here is
+            absent (checked once, on opening).
     """
 
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = Path(path)
-        self._db = _connect_read_only(self.path)
+        self._db = _connect_read_only(self.path, "uCO3D metadata")
+        check_columns(self._db, SEQUENCE_TABLE, SEQUENCE_COLUMNS, self.path)
+        check_columns(self._db, FRAME_TABLE, FRAME_COLUMNS, self.path)
 
     def close(self) -> None:
         self._db.close()
 
+    def _query(self, sql: str, args: tuple) -> list[tuple]:
+        try:
+            return self._db.execute(sql, args).fetchall()
+        except sqlite3.Error as e:  # the file itself is broken: every sequence would fail
+            raise MetadataError(f"{self.path.name}: {type(e).__name__}: {e}") from e
+
     def sequence(self, name: str) -> SequenceAnnotation:
         """The sequence row; raises :class:`SequenceFault` if absent or malformed."""
-        row = self._db.execute(
-            f"SELECT {', '.join(_SEQUENCE_COLUMNS)} FROM {SEQUENCE_TABLE} WHERE sequence_name = ?",
+        rows = self._query(
+            f"SELECT {', '.join(SEQUENCE_COLUMNS)} FROM {SEQUENCE_TABLE} WHERE sequence_name = ?",
             (name,),
-        ).fetchone()
-        if row is None:
+        )
+        if not rows:
             raise SequenceFault("bad_annotation", f"no {SEQUENCE_TABLE} row")
-        d = dict(zip(_SEQUENCE_COLUMNS, row, strict=True))
-        rot = decode_blob(d["alignment_rotation"], 9)
-        trans = decode_blob(d["alignment_translation"], 3)
+        d = dict(zip(SEQUENCE_COLUMNS, rows[0], strict=True))
+        rot = decode_blob(d["_alignment_R"], 9)
+        trans = decode_blob(d["_alignment_T"], 3)
+        scale = d["_alignment_scale"]
         return SequenceAnnotation(
             sequence_name=d["sequence_name"],
             category=d["category"],
@@ -244,34 +301,41 @@ class UCO3DMetadata:
             video_path=d["_video_path"],
             mask_video_path=d["_mask_video_path"],
             segmented_point_cloud_path=d["_segmented_point_cloud_path"],
-            alignment_rotation=None if rot is None else rot.reshape(3, 3),
-            alignment_translation=trans,
-            alignment_scale=None if d["alignment_scale"] is None else float(d["alignment_scale"]),
+            alignment_R=None if rot is None else rot.reshape(3, 3),
+            alignment_T=trans,
+            alignment_scale=None if scale is None else float(scale),
         )
 
     def frames(self, name: str) -> list[FrameAnnotation]:
         """All annotated frames of a sequence with a camera, sorted by (timestamp, number)."""
-        rows = self._db.execute(
-            f"SELECT {', '.join(_FRAME_COLUMNS)} FROM {FRAME_TABLE} WHERE sequence_name = ?",
+        rows = self._query(
+            f"SELECT {', '.join(FRAME_COLUMNS)} FROM {FRAME_TABLE} WHERE sequence_name = ?",
             (name,),
-        ).fetchall()
+        )
         frames = []
         for row in rows:
-            d = dict(zip(_FRAME_COLUMNS, row, strict=True))
+            d = dict(zip(FRAME_COLUMNS, row, strict=True))
             if d["_viewpoint_R"] is None or d["frame_timestamp"] is None:
                 continue  # no camera or no timestamp: unusable, as in the uCO3D loader
             size = decode_blob(d["_image_size"], 2, "i")
             dist = decode_blob(d["_viewpoint_colmap_distortion_coeffs"], 12)
+            focal = decode_blob(d["_viewpoint_focal_length"], 2)
+            pp = decode_blob(d["_viewpoint_principal_point"], 2)
+            T = decode_blob(d["_viewpoint_T"], 3)
+            if size is None or focal is None or pp is None or T is None:
+                raise SequenceFault(
+                    "bad_annotation", f"frame {d['frame_number']}: camera or size is NULL"
+                )
             frames.append(
                 FrameAnnotation(
                     frame_number=int(d["frame_number"]),
                     timestamp=float(d["frame_timestamp"]),
-                    image_size_hw=(int(size[0]), int(size[1])) if size is not None else (0, 0),
+                    image_size_hw=(int(size[0]), int(size[1])),
                     mask_mass=None if d["_mask_mass"] is None else float(d["_mask_mass"]),
                     R=decode_blob(d["_viewpoint_R"], 9).reshape(3, 3),
-                    T=decode_blob(d["_viewpoint_T"], 3),
-                    focal_length=decode_blob(d["_viewpoint_focal_length"], 2),
-                    principal_point=decode_blob(d["_viewpoint_principal_point"], 2),
+                    T=T,
+                    focal_length=focal,
+                    principal_point=pp,
                     distortion=np.zeros(12) if dist is None else dist,
                     intrinsics_format=d["_viewpoint_intrinsics_format"],
                 )
@@ -285,6 +349,28 @@ def set_list_path(root: str | os.PathLike, set_list: str) -> Path:
     if not set_list or any(c in set_list for c in "/\\") or set_list.startswith("."):
         raise ValueError(f"set list name must be a plain name, got {set_list!r}")
     return Path(root) / "set_lists" / f"set_lists_{set_list}.sqlite"
+
+
+def check_set_list(set_list_file: Path, subset: str) -> None:
+    """Raise :class:`MetadataError` unless ``set_list_file`` is a set list holding ``subset``.
+
+    The error names the subsets the file does hold. (The ``subset`` column has no index in the
+    release, so an absent subset costs one scan of the table.)
+    """
+    db = _connect_read_only(set_list_file, "set list")
+    try:
+        check_columns(db, SET_LISTS_TABLE, SET_LIST_COLUMNS, set_list_file)
+        query = f"SELECT 1 FROM {SET_LISTS_TABLE} WHERE subset = ? LIMIT 1"
+        if db.execute(query, (subset,)).fetchone() is None:
+            rows = db.execute(f"SELECT DISTINCT subset FROM {SET_LISTS_TABLE}").fetchall()
+            have = ", ".join(sorted(str(r[0]) for r in rows)) or "none"
+            raise MetadataError(
+                f"subset {subset!r} is not in {set_list_file.name} (it has: {have})"
+            )
+    except sqlite3.Error as e:
+        raise MetadataError(f"{set_list_file.name}: {type(e).__name__}: {e}") from e
+    finally:
+        db.close()
 
 
 class SetListIndex:
@@ -305,12 +391,11 @@ class SetListIndex:
         self.index_path = index_path
         if not index_path.is_file():
             self._build(set_list_file, subset, index_path)
-        self._db = _connect_read_only(index_path)
+        self._db = _connect_read_only(index_path, "set-list index")
 
     @staticmethod
     def _build(set_list_file: Path, subset: str, index_path: Path) -> None:
-        src = _connect_read_only(set_list_file)
-        src.close()  # only checks it exists and opens
+        _connect_read_only(set_list_file, "set list").close()
         partial = index_path.with_name(index_path.name + ".partial")
         partial.unlink(missing_ok=True)
         db = sqlite3.connect(partial)
@@ -324,6 +409,8 @@ class SetListIndex:
             db.execute("CREATE INDEX frames_by_sequence ON frames(sequence_name)")
             db.commit()
             db.execute("DETACH DATABASE src")
+        except sqlite3.Error as e:
+            raise MetadataError(f"{set_list_file.name}: {type(e).__name__}: {e}") from e
         finally:
             db.close()
         os.replace(partial, index_path)

@@ -109,9 +109,9 @@ def test_fixture_has_the_real_tables_and_blob_packing(world):
         "_video_path",
         "_mask_video_path",
         "_segmented_point_cloud_path",
-        "alignment_rotation",
-        "alignment_translation",
-        "alignment_scale",
+        "_alignment_R",
+        "_alignment_T",
+        "_alignment_scale",
     } <= seq_cols
     size, R, dist = db.execute(
         f"SELECT _image_size, _viewpoint_R, _viewpoint_colmap_distortion_coeffs FROM {FRAME_TABLE}"
@@ -122,7 +122,7 @@ def test_fixture_has_the_real_tables_and_blob_packing(world):
     np.testing.assert_allclose(struct.unpack("<12f", dist), truths["seq_000"].D, rtol=1e-6)
     sl = sqlite3.connect(root / "set_lists" / "set_lists_all-categories.sqlite")
     cols = [r[1] for r in sl.execute("PRAGMA table_info(set_lists)")]
-    assert cols == ["sequence_name", "frame_number", "subset"]
+    assert cols == ["frame_number", "sequence_name", "subset"]
 
 
 def test_camera_adapter_round_trip_and_projection():
@@ -309,7 +309,7 @@ def test_missing_alignment_falls_back_to_the_pca_frame(world):
     shutil.copytree(root, pca_root)
     with sqlite3.connect(pca_root / "metadata.sqlite") as db:
         db.execute(
-            f"UPDATE {SEQUENCE_TABLE} SET alignment_rotation = NULL WHERE sequence_name = ?",
+            f"UPDATE {SEQUENCE_TABLE} SET _alignment_R = NULL WHERE sequence_name = ?",
             (EVIL,),
         )
     manifest = convert(_config(pca_root, base / "out_pca", limit=1), show_progress=False)
