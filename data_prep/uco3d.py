@@ -55,11 +55,13 @@ from typing import Any
 import numpy as np
 
 from data_prep.uco3d_format import (
+    MetadataError,
     SequenceAnnotation,
     SequenceFault,
     SetListIndex,
     UCO3DMetadata,
     VideoReader,
+    check_set_list,
     pytorch3d_ndc_to_opencv,
     read_ply_points,
     safe_join,
@@ -70,6 +72,7 @@ from data_prep.uco3d_format import (
 from lightning_canon.data import schema
 
 __all__ = [
+    "ConversionError",
     "ConvertConfig",
     "convert",
     "convert_sequence",
@@ -86,8 +89,17 @@ PARTS = "parts"
 SET_LIST_INDEX = "set_list_index-{subset}.sqlite"
 MIN_MASK_PIXELS = 16
 MIN_CLOUD_POINTS = 16
+#: before the pool starts, sequences are tried from the front until one converts; when this
+#: many fail in a row the fault is the dataset's (or the command's), not theirs, and the run stops
+PROBE_SEQUENCES = 16
 _PARTIAL = ".partial"
 _PLAIN_NAME = re.compile(r"^[A-Za-z0-9_-]+$")
+
+
+class ConversionError(Exception):
+    """A fault of the whole run, not of one sequence: a wrong ``--root``, set list or subset, a
+    metadata schema other than uCO3D's, or a failure hitting every sequence. The command line
+    prints its message on one line and exits with status 2."""
 
 
 @dataclass(frozen=True)
@@ -99,8 +111,11 @@ class ConvertConfig:
         out: output folder (shards, ``parts/``, ``manifest.json``).
         set_list: set-list name, ``set_lists/set_lists_<set_list>.sqlite``.
         subset: subset of the set list ("train", "val").
-        views: K, views per group.
-        groups_per_sequence: G, groups (shard samples) per sequence.
+        views: V, views stored per shard sample (the training loader draws its K stratified
+            views from them on every visit); a sequence with fewer usable frames stores them all.
+        groups_per_sequence: G, shard samples per sequence (groups share no frame while a
+            stratum has enough).
+        min_views: a sequence with fewer usable annotated frames is skipped (``too_few_frames``).
         size: stored crop size S (square).
         margin: crop padding on each side, as a fraction of the longer mask-box side.
         sequences_per_shard: sequences per shard (the unit of work and of resumption).
@@ -112,14 +127,17 @@ class ConvertConfig:
         jpeg_quality: JPEG quality of the stored RGB.
         seed: seed of frame selection and point subsampling (combined with the sequence name).
         workers: processes (0: convert in this process; not part of the resumable identity).
+        decode_threads: FFmpeg decoding threads per video capture (0: FFmpeg's default of one
+            per core; not part of the identity).
     """
 
     root: Path
     out: Path
     set_list: str = "all-categories"
     subset: str = "train"
-    views: int = 4
-    groups_per_sequence: int = 4
+    views: int = 24
+    groups_per_sequence: int = 1
+    min_views: int = 4
     size: int = 512
     margin: float = 0.5
     sequences_per_shard: int = 64
@@ -130,10 +148,11 @@ class ConvertConfig:
     jpeg_quality: int = 95
     seed: int = 0
     workers: int = 1
+    decode_threads: int = 1
 
     def identity(self) -> dict[str, Any]:
         """The fields that decide the shards' bytes (a resumed run must match them)."""
-        skip = {"root", "out", "workers"}
+        skip = {"root", "out", "workers", "decode_threads"}
         return {f.name: getattr(self, f.name) for f in fields(self) if f.name not in skip}
 
     def validate(self) -> None:
@@ -142,6 +161,10 @@ class ConvertConfig:
         set_list_path(self.root, self.set_list)  # validates the name
         if self.views < 1 or self.groups_per_sequence < 1 or self.size < 8:
             raise ValueError("need views >= 1, groups-per-sequence >= 1 and size >= 8")
+        if not 1 <= self.min_views <= self.views:
+            raise ValueError(f"need 1 <= min-views <= views, got {self.min_views}, {self.views}")
+        if self.decode_threads < 0:
+            raise ValueError(f"need decode-threads >= 0, got {self.decode_threads}")
         if self.margin < 0 or self.sequences_per_shard < 1 or self.points < 1:
             raise ValueError("need margin >= 0, sequences-per-shard >= 1 and points >= 1")
 
@@ -357,8 +380,10 @@ def convert_sequence(
         for f in meta_db.frames(name)
         if f.frame_number in wanted and (f.mask_mass is None or f.mask_mass > 0)
     ]
-    if len(frames) < cfg.views:
-        raise SequenceFault("too_few_frames", f"{len(frames)} usable frames < {cfg.views} views")
+    if len(frames) < cfg.min_views:
+        raise SequenceFault(
+            "too_few_frames", f"{len(frames)} usable frames < {cfg.min_views} (--min-views)"
+        )
     points = read_ply_points(safe_join(cfg.root, seq.segmented_point_cloud_path, "point_cloud"))
     points = points[np.isfinite(points).all(axis=1)]
     if len(points) < MIN_CLOUD_POINTS:
@@ -369,18 +394,26 @@ def convert_sequence(
     R_seq_src, mode = _alignment_rotation(seq, cfg.alignment)
     frame = normalisation(points, R_seq_src)
     rng = _rng_for(name, cfg.seed)
-    selection = stratified_groups(len(frames), cfg.views, cfg.groups_per_sequence, rng)
+    num_views = min(cfg.views, len(frames))
+    selection = stratified_groups(len(frames), num_views, cfg.groups_per_sequence, rng)
 
+    needed = sorted(set(selection.ravel().tolist()))  # time order: one pass per video
+    stamps = [frames[i].timestamp for i in needed]
     views: dict[int, tuple[np.ndarray, ...]] = {}
-    with VideoReader(video_path, "video") as rgb_video, VideoReader(mask_path, "mask_video") as mv:
-        for i in sorted(set(selection.ravel().tolist())):  # time order: forward seeks
+    threads = cfg.decode_threads
+    with (
+        VideoReader(video_path, "video", threads) as rgb_video,
+        VideoReader(mask_path, "mask_video", threads) as mask_video,
+    ):
+        pairs = zip(
+            rgb_video.iter_frames(stamps), mask_video.iter_frames(stamps, channel=0), strict=True
+        )
+        for i, (rgb, mask) in zip(needed, pairs, strict=True):
             fr = frames[i]
-            rgb = rgb_video.read(fr.timestamp)
             if rgb.shape[:2] != tuple(fr.image_size_hw):
                 raise SequenceFault(
                     "bad_annotation", f"frame is {rgb.shape[:2]}, metadata says {fr.image_size_hw}"
                 )
-            mask = mv.read_channel(fr.timestamp, 0)
             if mask.shape != rgb.shape[:2]:
                 import cv2
 
@@ -412,7 +445,7 @@ def convert_sequence(
             meta=schema.SequenceMeta(
                 sequence_id=name,
                 category=seq.category or "",
-                num_views=cfg.views,
+                num_views=num_views,
                 image_size=(cfg.size, cfg.size),
                 frame_index=[frames[i].frame_number for i in idx],
                 num_frames=num_frames,
@@ -531,6 +564,8 @@ def _convert_shard(
         except SequenceFault as e:
             skipped.append({"sequence_name": name, "fault": e.kind, "reason": e.message})
             ok = False
+        except MetadataError:
+            raise  # the metadata as a whole is broken: no sequence would convert
         except Exception as e:  # a broken file must not end a 170k-sequence run
             skipped.append({"sequence_name": name, "fault": "error", "reason": repr(e)})
             ok = False
@@ -582,7 +617,7 @@ def _prepare_out(cfg: ConvertConfig) -> None:
         previous = json.loads(cfg_path.read_text())
         if previous != identity:
             diff = {k: (previous.get(k), v) for k, v in identity.items() if previous.get(k) != v}
-            raise SystemExit(
+            raise ConversionError(
                 f"{cfg.out} holds a conversion with other settings {diff} (old, new); "
                 "use another --out or delete it"
             )
@@ -610,6 +645,48 @@ def _read_manifest(out: Path) -> dict[str, Any]:
     return {"converter": "data_prep.uco3d", "schema_version": schema.SCHEMA_VERSION, "splits": {}}
 
 
+def _check_inputs(cfg: ConvertConfig) -> None:
+    """Refuse a wrong root, set list, subset or metadata schema before anything is written."""
+    metadata = Path(cfg.root) / "metadata.sqlite"
+    if not metadata.is_file():
+        raise ConversionError(f"--root {cfg.root} is not a uCO3D dataset root: no metadata.sqlite")
+    set_list = set_list_path(cfg.root, cfg.set_list)
+    if not set_list.is_file():
+        have = sorted(p.name for p in set_list.parent.glob("set_lists_*.sqlite"))
+        raise ConversionError(
+            f"--set-list {cfg.set_list}: no {set_list} (found: {', '.join(have) or 'none'})"
+        )
+    try:
+        UCO3DMetadata(metadata).close()  # checks the tables and columns read
+        check_set_list(set_list, cfg.subset)
+    except MetadataError as e:
+        raise ConversionError(str(e)) from e
+
+
+def _probe(cfg: ConvertConfig, names: Sequence[str]) -> None:
+    """Convert sequences from the front until one succeeds; stop the run if none of the first
+    :data:`PROBE_SEQUENCES` does (missing videos everywhere, a broken file, a wrong format)."""
+    meta_db, set_index = _open_inputs(cfg)
+    faults: list[tuple[str, str, str]] = []
+    for name in names[:PROBE_SEQUENCES]:
+        try:
+            convert_sequence(name, meta_db, set_index, cfg)
+            return
+        except SequenceFault as e:
+            faults.append((name, e.kind, e.message))
+        except MetadataError as e:
+            raise ConversionError(str(e)) from e
+        except Exception as e:
+            faults.append((name, "error", repr(e)))
+    if faults:
+        kinds = dict(Counter(kind for _, kind, _ in faults))
+        name, kind, message = faults[0]
+        raise ConversionError(
+            f"the first {len(faults)} sequences all failed {kinds}, e.g. {name!r}: {kind}: "
+            f"{message}"
+        )
+
+
 def convert(cfg: ConvertConfig, show_progress: bool = True) -> dict[str, Any]:
     """Run (or resume) the conversion of one subset into ``cfg.out``.
 
@@ -622,9 +699,16 @@ def convert(cfg: ConvertConfig, show_progress: bool = True) -> dict[str, Any]:
     """
     from tqdm import tqdm
 
-    cfg.validate()
+    try:
+        cfg.validate()
+    except ValueError as e:
+        raise ConversionError(str(e)) from e
+    _check_inputs(cfg)
     _prepare_out(cfg)
-    _, set_index = _open_inputs(cfg)
+    try:
+        _, set_index = _open_inputs(cfg)
+    except MetadataError as e:
+        raise ConversionError(str(e)) from e
     names = set_index.sequence_names()
     if cfg.limit is not None:
         names = names[: cfg.limit]
@@ -632,6 +716,8 @@ def convert(cfg: ConvertConfig, show_progress: bool = True) -> dict[str, Any]:
     tasks = [(i, names[i * n : (i + 1) * n]) for i in range((len(names) + n - 1) // n)]
     records = {i: r for i, _ in tasks if (r := _shard_done(cfg, i)) is not None}
     pending = [(i, chunk) for i, chunk in tasks if i not in records]
+    if not any(r["converted"] for r in records.values()):  # nothing known good yet: probe
+        _probe(cfg, [name for _, chunk in pending for name in chunk])
     bar = tqdm(
         total=sum(len(c) for _, c in pending),
         unit="seq",
@@ -681,6 +767,9 @@ def convert(cfg: ConvertConfig, show_progress: bool = True) -> dict[str, Any]:
                     break
     bar.close()
     elapsed = time.perf_counter() - start
+    if not any(r["converted"] for r in records.values()):
+        kinds = dict(Counter(s["fault"] for r in records.values() for s in r["skipped"]))
+        raise ConversionError(f"no sequence of {len(names)} converted (skipped by fault: {kinds})")
 
     ordered = [records[i] for i, _ in tasks]
     converted = [c for r in ordered for c in r["converted"]]
@@ -731,13 +820,15 @@ def _parse(argv: Sequence[str] | None) -> ConvertConfig:
     p.add_argument("--set-list", default="all-categories", help="set_lists_<name>.sqlite")
     p.add_argument("--subset", default="train", help="subset of the set list (train, val)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--views", type=int, default=4, help="K views per group")
-    p.add_argument("--groups-per-sequence", type=int, default=4, help="G groups per sequence")
+    p.add_argument("--views", type=int, default=24, help="V views stored per sample")
+    p.add_argument("--groups-per-sequence", type=int, default=1, help="G samples per sequence")
+    p.add_argument("--min-views", type=int, default=4, help="skip sequences with fewer frames")
     p.add_argument("--size", type=int, default=512, help="stored crop size S (square)")
     p.add_argument("--margin", type=float, default=0.5, help="crop padding per side / box side")
     p.add_argument("--sequences-per-shard", type=int, default=64)
     p.add_argument("--points", type=int, default=4096, help="max cloud points stored per group")
     p.add_argument("--workers", type=int, default=1, help="processes (0: in this process)")
+    p.add_argument("--decode-threads", type=int, default=1, help="FFmpeg threads per video")
     p.add_argument("--no-alignment", action="store_true", help="identity R_seq_src (no-PCA)")
     p.add_argument("--limit", type=int, default=None, help="first N sequences (sorted)")
     p.add_argument("--seed", type=int, default=0)
@@ -749,6 +840,7 @@ def _parse(argv: Sequence[str] | None) -> ConvertConfig:
         subset=a.subset,
         views=a.views,
         groups_per_sequence=a.groups_per_sequence,
+        min_views=a.min_views,
         size=a.size,
         margin=a.margin,
         sequences_per_shard=a.sequences_per_shard,
@@ -757,13 +849,18 @@ def _parse(argv: Sequence[str] | None) -> ConvertConfig:
         limit=a.limit,
         seed=a.seed,
         workers=a.workers,
+        decode_threads=a.decode_threads,
     )
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     """CLI entry point (see the module docstring)."""
     cfg = _parse(argv)
-    manifest = convert(cfg, show_progress=True)
+    try:
+        manifest = convert(cfg, show_progress=True)
+    except (ConversionError, MetadataError) as e:
+        print(f"python -m data_prep.uco3d: error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
     t = manifest["timing"]
     rate = t["this_run_sequences"] / t["this_run_seconds"] if t["this_run_seconds"] > 0 else 0.0
     print(

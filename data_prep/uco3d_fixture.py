@@ -599,6 +599,7 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--root", required=True, type=Path)
     p.add_argument("--sequences", type=int, default=4)
+    p.add_argument("--val", type=int, default=1, help="sequences in the val subset")
     p.add_argument("--frames", type=int, default=12, help="annotated frames per sequence")
     p.add_argument("--video-frames", type=int, default=None, help="frames per video")
     p.add_argument("--height", type=int, default=180)
@@ -614,6 +615,7 @@ def main(argv: list[str] | None = None) -> None:
     truths = make_fixture(
         a.root,
         num_sequences=a.sequences,
+        num_val=a.val,
         faults=() if a.no_faults else FAULTS,
         num_frames=a.frames,
         video_frames=a.video_frames,

@@ -51,9 +51,11 @@ import math
 import os
 import sqlite3
 import struct
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 
 import numpy as np
 
@@ -71,10 +73,14 @@ __all__ = [
     "SequenceFault",
     "SetListIndex",
     "UCO3DMetadata",
+    "SEEK_BACKOFF",
     "VideoReader",
     "decode_blob",
     "distort_normalized",
     "encode_blob",
+    "keyframe_indices",
+    "open_capture",
+    "plan_reads",
     "opencv_to_pytorch3d_ndc",
     "pytorch3d_ndc_to_opencv",
     "read_ply_points",
@@ -600,69 +606,165 @@ def undistortion_maps(
 
 # ----------------------------------------------------------------------------------- video
 
+#: OpenCV's seek (``cv2.CAP_PROP_POS_FRAMES``/``_MSEC``) lands on the keyframe at or before
+#: ``target - 16`` and decodes forward from there (``CvCapture_FFMPEG::seek``).
+SEEK_BACKOFF = 16
+
+
+def open_capture(path: Path, threads: int = 1) -> Any:
+    """``cv2.VideoCapture`` on the FFmpeg backend with at most ``threads`` decoding threads.
+
+    FFmpeg's decoder otherwise starts one thread per core in every capture, so ``W`` converter
+    workers on a ``W``-core machine would run ``W x W`` threads. ``cv2.CAP_PROP_N_THREADS`` is an
+    open-time parameter of the FFmpeg backend (OpenCV >= 4.8); where the installed OpenCV lacks
+    it the capture is opened without the cap. ``threads <= 0`` keeps FFmpeg's default.
+    """
+    import cv2
+
+    params: list[int] = []
+    if threads > 0 and hasattr(cv2, "CAP_PROP_N_THREADS"):
+        params = [cv2.CAP_PROP_N_THREADS, int(threads)]
+    return cv2.VideoCapture(str(path), cv2.CAP_FFMPEG, params)
+
+
+def keyframe_indices(path: Path) -> np.ndarray:
+    """Indices of the keyframes of a video, from its packets alone (no decoding).
+
+    Reads the stream in OpenCV's raw mode (``CAP_PROP_FORMAT = -1``), where ``read`` returns
+    the next encoded packet and ``CAP_PROP_LRF_HAS_KEY_FRAME`` says whether it holds a keyframe.
+    Packet ``i`` is taken as frame ``i``: in decode order a keyframe of a closed GOP comes after
+    exactly the frames shown before it. Returns all indices when the build cannot tell.
+    """
+    import cv2
+
+    if not hasattr(cv2, "CAP_PROP_LRF_HAS_KEY_FRAME"):
+        return np.arange(0)
+    cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG, [cv2.CAP_PROP_FORMAT, -1])
+    keys = []
+    try:
+        i = 0
+        while cap.grab():
+            if cap.get(cv2.CAP_PROP_LRF_HAS_KEY_FRAME):
+                keys.append(i)
+            i += 1
+    finally:
+        cap.release()
+    return np.asarray(keys, np.int64)
+
+
+def plan_reads(targets: np.ndarray, keyframes: np.ndarray) -> list[tuple[int, bool]]:
+    """Cheapest way through sorted frame indices: ``[(target, seek_first), ...]``.
+
+    Reaching ``n`` from the next undecoded frame ``cur`` costs ``n - cur + 1`` decodes forward,
+    or ``n - k + 1`` after a seek, ``k`` the last keyframe at or before ``n - SEEK_BACKOFF``
+    (what OpenCV's seek decodes). Each target takes the cheaper; without keyframe information
+    (``keyframes`` empty) every target is read forward.
+
+    >>> plan_reads(np.array([5, 100, 104]), np.array([0, 30, 60, 90]))
+    [(5, False), (100, True), (104, False)]
+    """
+    plan, cur = [], 0
+    for n in np.asarray(targets, np.int64).tolist():
+        seek = False
+        if len(keyframes) and n > cur:
+            j = np.searchsorted(keyframes, n - SEEK_BACKOFF, side="right") - 1
+            k = int(keyframes[j]) if j >= 0 else 0
+            seek = n - k < n - cur
+        plan.append((n, seek))
+        cur = n + 1
+    return plan
+
 
 class VideoReader:
-    """Frames of one video by timestamp (seconds), as uCO3D's loader seeks them.
+    """The frames of one video shown at given timestamps, decoded in one pass, front to back.
 
-    ``cv2.CAP_PROP_POS_MSEC`` seeks go to frame ``floor(t * fps + 0.5)`` (OpenCV's own rule) and
-    decode forward from the previous keyframe, which costs tens of frame decodes each. Requests
-    in increasing time that land at most ``sequential_frames`` ahead of the current position are
-    therefore served by decoding forward (``grab``) to that same frame instead of seeking.
+    The frame at ``t`` seconds is frame ``floor(t * fps + 0.5)``, the one
+    ``cv2.CAP_PROP_POS_MSEC`` seeks to (the uCO3D loader's reads). All frames a sequence needs are
+    asked for at once (:meth:`iter_frames`): frames in between are decoded without colour
+    conversion (``grab``), and a gap that a keyframe makes cheaper to jump is jumped with a seek
+    (:func:`plan_reads`); the video is never decoded past the last frame asked for.
 
     Args:
         path: the video file.
         what: name used in fault messages ("video", "mask_video").
-        sequential_frames: read forward instead of seeking for gaps up to this many frames.
+        threads: FFmpeg decoding threads of the capture (see :func:`open_capture`).
 
     Raises:
         SequenceFault: ``missing_<what>`` if the file is absent or cannot be opened.
     """
 
-    def __init__(self, path: Path, what: str, sequential_frames: int = 32) -> None:
+    def __init__(self, path: Path, what: str, threads: int = 1) -> None:
         import cv2
 
         self.path = path
         self.what = what
-        self.sequential_frames = sequential_frames
         if not path.is_file():
             raise SequenceFault(f"missing_{what}", f"{path.name} not found")
-        self._capture = cv2.VideoCapture(str(path))
+        self._capture = open_capture(path, threads)
         if not self._capture.isOpened():
             raise SequenceFault(f"missing_{what}", f"{path.name} cannot be opened")
         self._fps = float(self._capture.get(cv2.CAP_PROP_FPS))
+        if not self._fps > 0:
+            raise SequenceFault("unreadable_frame", f"{path.name} has no frame rate")
+        self._keyframes = keyframe_indices(path)
+        self._next = 0  # index of the next frame the capture will decode
 
-    def _read_bgr(self, timestamp: float) -> np.ndarray:
-        import cv2
-
+    def frame_index(self, timestamp: float) -> int:
+        """The index of the frame shown at ``timestamp`` seconds."""
         if not math.isfinite(timestamp) or timestamp < 0:
             raise SequenceFault("unreadable_frame", f"bad timestamp {timestamp}")
-        cap = self._capture
-        target = int(timestamp * self._fps + 0.5) if self._fps > 0 else -1
-        gap = target - int(cap.get(cv2.CAP_PROP_POS_FRAMES))  # frames to skip before target
-        ok = True
-        if target >= 0 and 0 <= gap <= self.sequential_frames:
-            for _ in range(gap):
-                ok = ok and cap.grab()
-        else:
-            cap.set(cv2.CAP_PROP_POS_MSEC, timestamp * 1000.0)
-        frame = None
-        if ok:
-            ok, frame = cap.read()
-        if not ok or frame is None:
-            raise SequenceFault(
-                "unreadable_frame", f"{self.path.name} has no frame at {timestamp:.3f} s"
-            )
-        return frame
+        return int(math.floor(timestamp * self._fps + 0.5))
 
-    def read(self, timestamp: float) -> np.ndarray:
-        """The RGB uint8 (H, W, 3) frame at ``timestamp``; raises ``unreadable_frame``."""
+    def iter_frames(
+        self, timestamps: Sequence[float], channel: int | None = None
+    ) -> Iterator[np.ndarray]:
+        """Yield the frame at each of ``timestamps`` (non-decreasing; repeats allowed).
+
+        Args:
+            timestamps: seconds from the start, sorted.
+            channel: None for RGB uint8 (H, W, 3); an RGB channel index for uint8 (H, W)
+                (masks: 0).
+
+        Raises:
+            SequenceFault: ``unreadable_frame`` if a frame cannot be decoded (e.g. the video is
+                shorter than its annotations).
+            ValueError: the timestamps go backwards, or a previous call read past them.
+        """
         import cv2
 
-        return cv2.cvtColor(self._read_bgr(timestamp), cv2.COLOR_BGR2RGB)
-
-    def read_channel(self, timestamp: float, channel: int = 0) -> np.ndarray:
-        """One RGB channel, uint8 (H, W), of the frame at ``timestamp`` (masks: channel 0)."""
-        return np.ascontiguousarray(self._read_bgr(timestamp)[..., 2 - channel])
+        index = [self.frame_index(t) for t in timestamps]
+        if any(b < a for a, b in zip(index, index[1:], strict=False)):
+            raise ValueError("iter_frames needs non-decreasing timestamps")
+        if index and index[0] < self._next:
+            raise ValueError("iter_frames reads forward only: open a new reader to go back")
+        cap = self._capture
+        keyframes = self._keyframes if self._next == 0 else np.arange(0)
+        plan = dict(plan_reads(np.unique(np.asarray(index, np.int64)), keyframes))
+        last, frame = -1, None
+        for n in index:
+            if n != last:
+                ok = True
+                if plan[n]:
+                    ok = cap.set(cv2.CAP_PROP_POS_FRAMES, n)
+                    self._next = n
+                while ok and self._next < n:
+                    ok = cap.grab()  # decode without the colour conversion
+                    self._next += 1
+                bgr = None
+                if ok:
+                    ok, bgr = cap.read()
+                    self._next += 1
+                if not ok or bgr is None:
+                    raise SequenceFault(
+                        "unreadable_frame",
+                        f"{self.path.name} has no frame {n} ({n / self._fps:.3f} s)",
+                    )
+                if channel is None:
+                    frame = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+                else:
+                    frame = np.ascontiguousarray(bgr[..., 2 - channel])
+                last = n
+            yield frame
 
     def close(self) -> None:
         self._capture.release()

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import hashlib
+import importlib
 import json
 import os
+import re
 import shutil
 import signal
 import sqlite3
-import struct
 import subprocess
 import sys
 import tarfile
@@ -24,9 +25,11 @@ from data_prep.shards import read_shard
 from data_prep.uco3d import (
     MANIFEST,
     PARTS,
+    ConversionError,
     ConvertConfig,
     convert,
     crop_view,
+    main,
     sample_key,
     stratified_groups,
 )
@@ -35,9 +38,13 @@ from data_prep.uco3d_format import (
     FRAME_TABLE,
     SEQUENCE_TABLE,
     SequenceFault,
+    UCO3DMetadata,
     VideoReader,
     distort_normalized,
+    keyframe_indices,
+    open_capture,
     opencv_to_pytorch3d_ndc,
+    plan_reads,
     pytorch3d_ndc_to_opencv,
     read_ply_points,
     undistort_pixels,
@@ -85,44 +92,82 @@ def _shard_hashes(out: Path) -> dict[str, str]:
 # ---------------------------------------------------------------------------- real format
 
 
-def test_fixture_has_the_real_tables_and_blob_packing(world):
-    _, root, truths = world
+def _owner_orm():
+    """facebookresearch/uco3d's own ORM (vendored unchanged under tests/data_prep/uco3d_owner)."""
+    pytest.importorskip("sqlalchemy", minversion="2.0")
+    return importlib.import_module("tests.data_prep.uco3d_owner.orm_types")
+
+
+def test_fixture_has_every_column_of_the_owner_schema(world):
+    orm = _owner_orm()
+    from sqlalchemy.dialects import sqlite as sqlite_dialect
+
+    _, root, _ = world
     db = sqlite3.connect(root / "metadata.sqlite")
-    frame_cols = {r[1] for r in db.execute(f"PRAGMA table_info({FRAME_TABLE})")}
-    seq_cols = {r[1] for r in db.execute(f"PRAGMA table_info({SEQUENCE_TABLE})")}
-    assert {
-        "sequence_name",
-        "frame_number",
-        "frame_timestamp",
-        "_image_size",
-        "_mask_mass",
-        "_viewpoint_R",
-        "_viewpoint_T",
-        "_viewpoint_focal_length",
-        "_viewpoint_principal_point",
-        "_viewpoint_colmap_distortion_coeffs",
-        "_viewpoint_intrinsics_format",
-    } <= frame_cols
-    assert {
-        "category",
-        "super_category",
-        "_video_path",
-        "_mask_video_path",
-        "_segmented_point_cloud_path",
-        "_alignment_R",
-        "_alignment_T",
-        "_alignment_scale",
-    } <= seq_cols
-    size, R, dist = db.execute(
-        f"SELECT _image_size, _viewpoint_R, _viewpoint_colmap_distortion_coeffs FROM {FRAME_TABLE}"
-        " WHERE sequence_name = 'seq_000' AND frame_number = 3"
-    ).fetchone()
-    assert struct.unpack("<2i", size) == truths["seq_000"].image_size_hw  # int32 (H, W)
-    assert len(R) == 9 * 4 and len(dist) == 12 * 4  # float32 little-endian
-    np.testing.assert_allclose(struct.unpack("<12f", dist), truths["seq_000"].D, rtol=1e-6)
+    for model in (orm.UCO3DFrameAnnotation, orm.UCO3DSequenceAnnotation):
+        table = model.__table__
+        owner = [
+            (c.name, str(c.type.compile(dialect=sqlite_dialect.dialect())), not c.nullable)
+            for c in table.columns
+        ]
+        ours = [
+            (r[1], r[2], bool(r[3]) or bool(r[5]))
+            for r in db.execute(f"PRAGMA table_info({table.name})")
+        ]
+        assert ours == owner  # every column, in order, with the owner's types and NOT NULLs
+        for name, _, _ in owner:  # and every one of them written in every row
+            nulls = db.execute(f'SELECT COUNT(*) FROM {table.name} WHERE "{name}" IS NULL')
+            assert nulls.fetchone()[0] == 0, (table.name, name)
+        indexes = {r[1] for r in db.execute(f"PRAGMA index_list({table.name})")}
+        assert {i.name for i in table.indexes} <= indexes
     sl = sqlite3.connect(root / "set_lists" / "set_lists_all-categories.sqlite")
     cols = [r[1] for r in sl.execute("PRAGMA table_info(set_lists)")]
-    assert cols == ["frame_number", "sequence_name", "subset"]
+    assert cols == ["frame_number", "sequence_name", "subset"]  # the owner README's to_sql
+
+
+def test_owner_orm_and_our_reader_agree_on_the_fixture(world):
+    orm = _owner_orm()
+    import sqlalchemy as sa
+
+    _, root, truths = world
+    engine = sa.create_engine(f"sqlite:///{root / 'metadata.sqlite'}")
+    meta = UCO3DMetadata(root / "metadata.sqlite")
+    F, S = orm.UCO3DFrameAnnotation, orm.UCO3DSequenceAnnotation
+    with sa.orm.Session(engine) as session:
+        for name, truth in truths.items():
+            owner = session.scalars(sa.select(S).where(S.sequence_name == name)).one()
+            ours = meta.sequence(name)
+            assert (owner.category, owner.super_category) == (ours.category, ours.super_category)
+            assert owner.video.path == ours.video_path
+            assert owner.mask_video.path == ours.mask_video_path
+            assert owner.segmented_point_cloud.path == ours.segmented_point_cloud_path
+            np.testing.assert_array_equal(np.array(owner.alignment.R), ours.alignment_R)
+            np.testing.assert_array_equal(np.array(owner.alignment.T), ours.alignment_T)
+            assert owner.alignment.scale == ours.alignment_scale
+            np.testing.assert_allclose(ours.alignment_R, truth.R_a, atol=1e-6)  # float32
+            assert owner.caption.text and owner.short_caption.text
+            rows = session.scalars(sa.select(F).where(F.sequence_name == name)).all()
+            by_number = {f.frame_number: f for f in meta.frames(name)}
+            assert sorted(by_number) == sorted(r.frame_number for r in rows)
+            for row in rows:
+                f = by_number[row.frame_number]
+                assert row.frame_timestamp == f.timestamp
+                assert tuple(row.image.size) == f.image_size_hw == truth.image_size_hw
+                vp = row.viewpoint
+                np.testing.assert_array_equal(np.array(vp.R), f.R)
+                np.testing.assert_array_equal(np.array(vp.T), f.T)
+                np.testing.assert_array_equal(np.array(vp.focal_length), f.focal_length)
+                np.testing.assert_array_equal(np.array(vp.principal_point), f.principal_point)
+                np.testing.assert_array_equal(np.array(vp.colmap_distortion_coeffs), f.distortion)
+                assert row.mask.mass == f.mask_mass
+                _, _, K = pytorch3d_ndc_to_opencv(
+                    np.array(vp.R),
+                    np.array(vp.T),
+                    vp.focal_length,
+                    vp.principal_point,
+                    row.image.size,
+                )
+                np.testing.assert_allclose(K, truth.K, rtol=1e-6)
 
 
 def test_camera_adapter_round_trip_and_projection():
@@ -186,7 +231,7 @@ def test_undistortion_round_trip_image(world, converted):
             K = g.K[v].astype(np.float64)
             xy = (pix - K[:2, 2]) / [K[0, 0], K[1, 1]]
             rays = np.concatenate([xy, np.ones((len(xy), 1))], 1)
-            hit, _ = render_ellipsoid(rays, t.R_cam_aligned[f], t.t_cam_aligned[f], t.radii)
+            hit, _ = render_ellipsoid(rays, *t.camera(f), t.radii)
             hit, mask = hit.reshape(SIZE, SIZE), g.mask[v] > 0
             assert (hit & mask).sum() / (hit | mask).sum() > 0.96
             np.testing.assert_allclose(
@@ -194,16 +239,57 @@ def test_undistortion_round_trip_image(world, converted):
             )
 
 
-def test_video_reads_forward_exactly_like_seeks(world):
+def _seek_read(path: Path, t: float) -> np.ndarray:
+    """The uCO3D loader's read: a fresh capture, a CAP_PROP_POS_MSEC seek, one read."""
+    cap = cv2.VideoCapture(str(path))
+    cap.set(cv2.CAP_PROP_POS_MSEC, t * 1000)
+    ok, bgr = cap.read()
+    cap.release()
+    assert ok
+    return bgr[..., ::-1]
+
+
+def test_one_pass_reads_the_frames_the_owner_seeks_to(world):
     _, root, _ = world
+    stamps = [0.0, 0.1, 0.1, 0.3, 0.32, 0.5, 0.8, 1.1]
     for name in ("rgb_video.mp4", "mask_video.mkv"):
         path = root / "toys" / "ball" / "seq_001" / name
-        seek = VideoReader(path, "video", sequential_frames=0)
-        forward = VideoReader(path, "video", sequential_frames=1000)
-        for t in [0.0, 0.1, 0.3, 0.32, 0.5, 0.8, 1.1]:
-            np.testing.assert_array_equal(forward.read(t), seek.read(t))
-        with pytest.raises(SequenceFault, match="unreadable_frame"):
-            forward.read(5.0)
+        with VideoReader(path, "video") as reader:
+            frames = list(reader.iter_frames(stamps))
+        assert len(frames) == len(stamps)
+        for t, frame in zip(stamps, frames, strict=True):
+            np.testing.assert_array_equal(frame, _seek_read(path, t))
+        with VideoReader(path, "video") as reader:
+            with pytest.raises(SequenceFault, match="unreadable_frame"):
+                list(reader.iter_frames([0.2, 5.0]))
+        with VideoReader(path, "video") as reader, pytest.raises(ValueError, match="non-decr"):
+            list(reader.iter_frames([0.5, 0.2]))
+
+
+def test_capture_threads_are_capped_per_capture(world):
+    _, root, _ = world
+    path = root / "toys" / "ball" / "seq_001" / "rgb_video.mp4"
+    for threads in (1, 3):
+        cap = open_capture(path, threads)
+        assert cap.isOpened() and cap.get(cv2.CAP_PROP_N_THREADS) == threads
+        cap.release()
+    assert keyframe_indices(path)[0] == 0
+
+
+def test_plan_reads_seeks_only_where_a_keyframe_makes_it_cheaper():
+    keys = np.arange(0, 720, 45)
+    # 10: forward (10 decodes); 400: seek (from keyframe 360 <= 400 - 16: 40 decodes, not 389);
+    # 420: forward (18, not 60 from 360); 480: seek (30 from 450, not 39 forward from 441)
+    assert plan_reads(np.array([10, 400, 401, 420, 480]), keys) == [
+        (10, False),
+        (400, True),
+        (401, False),
+        (420, False),
+        (480, True),
+    ]
+    assert all(not seek for _, seek in plan_reads(np.array([10, 400]), np.arange(0)))
+    intra = np.arange(720)  # every frame a keyframe: every long gap is a seek
+    assert [seek for _, seek in plan_reads(np.array([0, 100, 200]), intra)] == [False, True, True]
 
 
 def test_ply_reader_binary_and_ascii(tmp_path):
@@ -275,6 +361,14 @@ def test_points_project_inside_masks(converted):
             assert inside.mean() >= 0.9, (g.key, v, inside.mean())
 
 
+def _axes_aligned(P: np.ndarray) -> bool:
+    """Whether the cloud's covariance is diagonal up to sampling noise (4 standard errors of a
+    product moment of ``len(P)`` points)."""
+    cov = np.cov(P.T)
+    noise = 4 * np.sqrt(np.outer(np.diag(cov), np.diag(cov)) / len(P))
+    return bool((np.abs(cov - np.diag(np.diag(cov))) < noise).all())
+
+
 def test_normalisation_applies_the_stored_alignment(world, converted):
     base, root, truths = world
     _, manifest, groups = converted
@@ -285,8 +379,7 @@ def test_normalisation_applies_the_stored_alignment(world, converted):
         assert abs(np.linalg.norm(hi - lo) - 1) < 0.03 and np.abs((lo + hi) / 2).max() < 0.02
         R_a = truths[g.meta.sequence_id].R_a
         np.testing.assert_allclose(np.array(g.meta.R_seq_src), R_a.T, atol=1e-5)
-        cov = np.cov(P.T)  # the ellipsoid's axes are the aligned frame's axes
-        assert np.abs(cov - np.diag(np.diag(cov))).max() < 0.1 * np.diag(cov).min()
+        assert _axes_aligned(P)  # the ellipsoid's axes are the aligned frame's
 
     raw = convert(_config(root, base / "out_noalign", alignment=False, limit=1), False)
     assert raw["converted"][0]["sequence_name"] == EVIL
@@ -319,8 +412,7 @@ def test_missing_alignment_falls_back_to_the_pca_frame(world):
     R = np.array(g.meta.R_seq_src)
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-6)
     assert np.linalg.det(R) > 0
-    cov = np.cov(g.points.astype(np.float64).T)  # PCA axes = the ellipsoid's axes
-    assert np.abs(cov - np.diag(np.diag(cov))).max() < 0.1 * np.diag(cov).min()
+    assert _axes_aligned(g.points.astype(np.float64))  # PCA axes = the ellipsoid's axes
 
 
 @pytest.mark.parametrize("fault", FAULTS)
@@ -412,5 +504,228 @@ def test_resume_after_kill_gives_the_same_shards(world):
 def test_resume_refuses_other_settings(world, converted):
     _, root, _ = world
     out, _, _ = converted
-    with pytest.raises(SystemExit, match="other settings"):
+    with pytest.raises(ConversionError, match="other settings"):
         convert(replace(_config(root, out), size=SIZE // 2), show_progress=False)
+
+
+# ----------------------------------------------------------------------- acceptance (official)
+
+
+def _cli(*args: object) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-m", "data_prep.uco3d", *map(str, args)]
+    return subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def fresh_views(world):
+    """The CLI's layout: one sample of V = 8 stored views per sequence, through a worker pool."""
+    base, root, _ = world
+    out = base / "out_views"
+    run = _cli("--root", root, "--out", out, "--views", 8, "--size", SIZE, "--workers", 1)
+    assert run.returncode == 0, run.stderr
+    manifest = json.loads((out / MANIFEST).read_text())["splits"]["train"]
+    groups = [
+        schema.decode_sample(raw)
+        for s in manifest["shard_files"]
+        for raw in read_shard(out / s["file"])
+    ]
+    return out, run, manifest, groups
+
+
+def test_acceptance_exactly_the_good_sequences_faults_by_kind(world, fresh_views):
+    _, _, truths = world
+    _, run, manifest, groups = fresh_views
+    good = {n for n, t in truths.items() if t.split == "train" and t.fault is None}
+    assert {c["sequence_name"] for c in manifest["converted"]} == good
+    assert {g.meta.sequence_id for g in groups} == good and len(groups) == len(good)
+    assert {s["sequence_name"]: s["fault"] for s in manifest["skipped"]} == {
+        f"fault_{f}": f for f in FAULTS
+    }
+    assert manifest["skipped_by_fault"] == dict.fromkeys(sorted(FAULTS), 1)
+    summary = run.stderr.strip().splitlines()[-1]  # the CLI's one-line summary names each kind
+    assert f"{len(good)} converted, {len(FAULTS)} skipped" in summary
+    assert all(f"'{f}': 1" in summary for f in FAULTS)
+
+
+def _seq_from_aligned(g: schema.SequenceGroup, t) -> tuple[np.ndarray, np.ndarray, float]:
+    """``x_seq = M @ x_aligned + m`` of the stored normalisation, and the scale ratio.
+
+    ``x_raw = R_a @ (x_aligned / s - T_a)`` (the fixture's SfM frame) and
+    ``x_seq = scale * R_seq_src @ (x_raw - center_src)``.
+    """
+    R_seq_src = np.array(g.meta.R_seq_src)
+    c = np.array(g.meta.center_src)
+    M = g.meta.scale * R_seq_src @ t.R_a / t.s
+    m = -g.meta.scale * R_seq_src @ (t.R_a @ t.T_a + c)
+    return M, m, g.meta.scale / t.s
+
+
+def test_acceptance_stored_cameras_are_the_truth_under_the_stored_normalisation(world, fresh_views):
+    _, _, truths = world
+    _, _, _, groups = fresh_views
+    for g in groups:
+        t = truths[g.meta.sequence_id]
+        assert g.meta.num_views == 8
+        M, m, k = _seq_from_aligned(g, t)
+        M_inv = np.linalg.inv(M)
+        for v, f in enumerate(g.meta.frame_index):
+            R, tt = t.camera(f)  # x_cam = R x_aligned + tt; x_aligned = M^-1 (x_seq - m)
+            np.testing.assert_allclose(g.R_cam_seq[v], k * R @ M_inv, atol=2e-5)
+            np.testing.assert_allclose(g.t_cam_seq[v], k * (tt - R @ M_inv @ m), atol=1e-4)
+
+
+def test_acceptance_truth_points_project_into_the_stored_masks(world, fresh_views):
+    _, _, truths = world
+    _, _, _, groups = fresh_views
+    rng = np.random.default_rng(5)
+    for g in groups:
+        t = truths[g.meta.sequence_id]
+        dirs = rng.normal(size=(3000, 3))
+        surface = dirs / np.linalg.norm(dirs, axis=1, keepdims=True) * t.radii  # aligned frame
+        M, m, _ = _seq_from_aligned(g, t)
+        x_seq = surface @ M.T + m
+        for v in range(g.meta.num_views):
+            x = x_seq @ g.R_cam_seq[v].astype(np.float64).T + g.t_cam_seq[v]
+            uv = (x @ g.K[v].astype(np.float64).T)[:, :2] / x[:, 2:]
+            ij = np.floor(uv).astype(int)
+            assert ((ij >= 0) & (ij < SIZE)).all(), (g.key, v)
+            mask = g.mask[v] > 0
+            inside = mask[ij[:, 1], ij[:, 0]]
+            near = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8))[ij[:, 1], ij[:, 0]]
+            # all within a pixel of the mask; the misses are rim points on the silhouette's edge
+            assert near.all() and inside.mean() > 0.9, (g.key, v, near.mean(), inside.mean())
+
+
+@pytest.mark.parametrize(
+    "breakage, named",
+    [
+        (f"ALTER TABLE {SEQUENCE_TABLE} DROP COLUMN _alignment_R", "_alignment_R"),
+        # the names an older reader (and fixture) used instead of the owner's
+        (
+            f"ALTER TABLE {SEQUENCE_TABLE} RENAME COLUMN _alignment_T TO alignment_translation",
+            "_alignment_T",
+        ),
+        (f"ALTER TABLE {FRAME_TABLE} DROP COLUMN _viewpoint_focal_length", "_viewpoint_focal"),
+        (f"DROP TABLE {FRAME_TABLE}", FRAME_TABLE),
+    ],
+)
+def test_acceptance_metadata_lacking_a_column_stops_with_exit_2(
+    world, tmp_path, capsys, breakage, named
+):
+    _, root, _ = world
+    broken = tmp_path / "root"
+    shutil.copytree(root, broken)
+    with sqlite3.connect(broken / "metadata.sqlite") as db:
+        db.execute(breakage)
+    with pytest.raises(SystemExit) as exit_:
+        main(["--root", str(broken), "--out", str(tmp_path / "out"), "--workers", "0"])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and named in err and "Traceback" not in err
+    assert not (tmp_path / "out").exists()  # refused before anything is written
+
+
+def test_a_failure_hitting_every_sequence_stops_before_the_pool(world, tmp_path):
+    _, root, _ = world
+    bare = tmp_path / "root"
+    shutil.copytree(root, bare)
+    for video in bare.rglob("rgb_video.mp4"):
+        video.unlink()  # e.g. a download without the rgb_videos modality
+    # all 10 training sequences fail, 8 of them for the missing video (the others fail earlier)
+    expected = "the first 10 sequences all failed {'missing_video': 8"
+    with pytest.raises(ConversionError, match=re.escape(expected)):
+        convert(_config(bare, tmp_path / "out", workers=2), show_progress=False)
+    assert not list((tmp_path / "out" / PARTS).glob("*.json"))  # no shard was started
+
+
+def test_a_run_that_converts_nothing_exits_non_zero(world, tmp_path, capsys):
+    _, root, _ = world
+    faulty = tmp_path / "root"
+    shutil.copytree(root, faulty)
+    with sqlite3.connect(faulty / "set_lists" / "set_lists_faulty.sqlite") as db:
+        db.execute(
+            "ATTACH DATABASE ? AS src",
+            (str(root / "set_lists" / "set_lists_all-categories.sqlite"),),
+        )
+        faults_only = "SELECT * FROM src.set_lists WHERE sequence_name LIKE 'fault_%'"
+        db.execute(f"CREATE TABLE set_lists AS {faults_only}")
+    with pytest.raises(SystemExit) as exit_:
+        main(["--root", str(faulty), "--set-list", "faulty", "--out", str(tmp_path / "out")])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and f"the first {len(FAULTS)} sequences all failed" in err
+
+
+@pytest.mark.parametrize(
+    "args, named",
+    [
+        (["--subset", "nosuch"], "'nosuch' is not in set_lists_all-categories.sqlite (it has: "),
+        (["--set-list", "nosuch"], "set_lists_nosuch.sqlite"),
+        (["--views", "0"], "views"),
+    ],
+)
+def test_user_errors_exit_2_with_one_line(world, tmp_path, capsys, args, named):
+    _, root, _ = world
+    with pytest.raises(SystemExit) as exit_:
+        main(["--root", str(root), "--out", str(tmp_path / "out"), *args])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and named in err, err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_bad_root_exits_2_with_one_line(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["--root", str(tmp_path / "nowhere"), "--out", str(tmp_path / "out")])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "no metadata.sqlite" in err
+
+
+# ------------------------------------------------------------------- fresh views every visit
+
+
+def test_loader_draws_fresh_stratified_views_on_every_visit(fresh_views):
+    import torch
+
+    from lightning_canon.data.datamodule import SequenceGroupDataModule, StratifiedViews
+    from lightning_canon.data.pipeline import GroupStream, expand_shards
+
+    out, _, _, groups = fresh_views
+    stored = {g.meta.sequence_id: sorted(g.meta.frame_index) for g in groups}
+
+    def frames_of(group, rng):
+        return {"frames": torch.tensor(group.meta.frame_index), "seq": group.meta.sequence_id}
+
+    stream = GroupStream(
+        expand_shards(str(out / "train-*.tar")),
+        frames_of,
+        batch_size=1,
+        resampled=True,
+        epoch_batches=60,
+        select_views=StratifiedViews(4),  # the training loader's own selector
+    )
+    visits: dict[str, list[tuple[int, ...]]] = {}
+    for batch in stream:
+        visits.setdefault(batch["seq"][0], []).append(tuple(batch["frames"][0].tolist()))
+    assert sum(map(len, visits.values())) == 60
+    for seq, picks in visits.items():
+        strata = np.array_split(np.array(stored[seq]), 4)  # 8 stored views: 2 per stratum
+        for pick in picks:
+            assert all(f in stratum for f, stratum in zip(pick, strata, strict=True))
+        if len(picks) >= 6:
+            assert len(set(picks)) > 1, (seq, picks)  # a new draw on each visit
+
+    dm = SequenceGroupDataModule(
+        train_shards=str(out / "train-*.tar"),
+        views_per_group=4,
+        groups_per_batch=2,
+        crop_size=32,
+        num_points=64,
+        num_workers=0,
+        epoch_groups=4,
+        photometric_aug=False,
+    )
+    batch = next(iter(dm.train_dataloader()))
+    assert batch[schema.BATCH_IMAGE].shape == (2, 4, 3, 32, 32)
+    assert batch[schema.BATCH_K].shape == (2, 4, 3, 3)
