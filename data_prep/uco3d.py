@@ -65,6 +65,7 @@ from data_prep.uco3d_format import (
     pytorch3d_ndc_to_opencv,
     read_ply_points,
     safe_join,
+    seek_cost,
     set_list_path,
     undistort_pixels,
     undistortion_maps,
@@ -116,6 +117,9 @@ class ConvertConfig:
         groups_per_sequence: G, shard samples per sequence (groups share no frame while a
             stratum has enough).
         min_views: a sequence with fewer usable annotated frames is skipped (``too_few_frames``).
+        cheap_frames: within each temporal stratum take the annotated frames that are cheapest
+            to decode (fewest frames between the keyframe a seek lands on and the frame, in both
+            videos) instead of random ones.
         size: stored crop size S (square).
         margin: crop padding on each side, as a fraction of the longer mask-box side.
         sequences_per_shard: sequences per shard (the unit of work and of resumption).
@@ -138,6 +142,7 @@ class ConvertConfig:
     views: int = 24
     groups_per_sequence: int = 1
     min_views: int = 4
+    cheap_frames: bool = True
     size: int = 512
     margin: float = 0.5
     sequences_per_shard: int = 64
@@ -192,23 +197,28 @@ def _rng_for(sequence_name: str, seed: int) -> np.random.Generator:
 
 
 def stratified_groups(
-    num_frames: int, views: int, groups: int, rng: np.random.Generator
+    num_frames: int,
+    views: int,
+    groups: int,
+    rng: np.random.Generator,
+    cost: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Stratified temporal sampling with jitter: (G, K) indices into time-sorted frames.
+    """Stratified temporal sampling: (G, V) indices into time-sorted frames.
 
-    The frames are cut into ``views`` contiguous strata of (nearly) equal length; within each
-    stratum a random permutation is drawn and group ``g`` takes its entry ``g mod len``, so each
-    group has one frame per stratum and groups repeat a frame only when a stratum is shorter
-    than ``groups``.
+    The frames are cut into ``views`` contiguous strata of (nearly) equal length. Within each
+    stratum the frames are ranked, by ``cost`` when given (ties in random order), else in
+    random order, and group ``g`` takes rank ``g mod len``; so each group has one frame per
+    stratum, and groups repeat a frame only when a stratum is shorter than ``groups``.
 
     Args:
         num_frames: number of time-sorted frames, >= ``views``.
-        views: K.
+        views: V.
         groups: G.
         rng: generator (seeded by sequence name for determinism).
+        cost: (num_frames,) price of each frame (e.g. decodes to reach it), or None.
 
     Returns:
-        int64 (G, K) array, increasing along K.
+        int64 (G, V) array, increasing along V.
     """
     if num_frames < views:
         raise ValueError(f"need at least {views} frames, got {num_frames}")
@@ -217,6 +227,8 @@ def stratified_groups(
     for k in range(views):
         lo, hi = int(bounds[k]), int(bounds[k + 1])
         perm = lo + rng.permutation(hi - lo)
+        if cost is not None:
+            perm = perm[np.argsort(np.asarray(cost)[perm], kind="stable")]
         out[:, k] = perm[np.arange(groups) % len(perm)]
     return out
 
@@ -395,16 +407,21 @@ def convert_sequence(
     frame = normalisation(points, R_seq_src)
     rng = _rng_for(name, cfg.seed)
     num_views = min(cfg.views, len(frames))
-    selection = stratified_groups(len(frames), num_views, cfg.groups_per_sequence, rng)
-
-    needed = sorted(set(selection.ravel().tolist()))  # time order: one pass per video
-    stamps = [frames[i].timestamp for i in needed]
     views: dict[int, tuple[np.ndarray, ...]] = {}
     threads = cfg.decode_threads
     with (
         VideoReader(video_path, "video", threads) as rgb_video,
         VideoReader(mask_path, "mask_video", threads) as mask_video,
     ):
+        cost = None
+        if cfg.cheap_frames:  # within a stratum, prefer the frames a seek reaches soonest
+            index = np.array([rgb_video.frame_index(f.timestamp) for f in frames])
+            cost = seek_cost(index, rgb_video.keyframes) + seek_cost(index, mask_video.keyframes)
+        selection = stratified_groups(
+            len(frames), num_views, cfg.groups_per_sequence, rng, cost=cost
+        )
+        needed = sorted(set(selection.ravel().tolist()))  # time order: one pass per video
+        stamps = [frames[i].timestamp for i in needed]
         pairs = zip(
             rgb_video.iter_frames(stamps), mask_video.iter_frames(stamps, channel=0), strict=True
         )
@@ -823,6 +840,11 @@ def _parse(argv: Sequence[str] | None) -> ConvertConfig:
     p.add_argument("--views", type=int, default=24, help="V views stored per sample")
     p.add_argument("--groups-per-sequence", type=int, default=1, help="G samples per sequence")
     p.add_argument("--min-views", type=int, default=4, help="skip sequences with fewer frames")
+    p.add_argument(
+        "--random-frames",
+        action="store_true",
+        help="random frames per stratum, not the cheapest to decode",
+    )
     p.add_argument("--size", type=int, default=512, help="stored crop size S (square)")
     p.add_argument("--margin", type=float, default=0.5, help="crop padding per side / box side")
     p.add_argument("--sequences-per-shard", type=int, default=64)
@@ -841,6 +863,7 @@ def _parse(argv: Sequence[str] | None) -> ConvertConfig:
         views=a.views,
         groups_per_sequence=a.groups_per_sequence,
         min_views=a.min_views,
+        cheap_frames=not a.random_frames,
         size=a.size,
         margin=a.margin,
         sequences_per_shard=a.sequences_per_shard,

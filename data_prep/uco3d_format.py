@@ -87,6 +87,7 @@ __all__ = [
     "check_columns",
     "check_set_list",
     "safe_join",
+    "seek_cost",
     "set_list_path",
     "undistort_pixels",
     "undistortion_maps",
@@ -652,6 +653,21 @@ def keyframe_indices(path: Path) -> np.ndarray:
     return np.asarray(keys, np.int64)
 
 
+def seek_cost(frames: np.ndarray, keyframes: np.ndarray) -> np.ndarray:
+    """Frames decoded to reach each of ``frames`` by a seek: ``n - k + 1``, ``k`` the last
+    keyframe at or before ``n - SEEK_BACKOFF`` (zeros when the keyframes are unknown).
+
+    >>> seek_cost(np.array([10, 16, 61, 100]), np.array([0, 45, 90]))
+    array([11, 17, 17, 56])
+    """
+    frames = np.asarray(frames, np.int64)
+    if len(keyframes) == 0:
+        return np.zeros(len(frames), np.int64)
+    j = np.searchsorted(keyframes, frames - SEEK_BACKOFF, side="right") - 1
+    k = np.where(j >= 0, np.asarray(keyframes)[np.maximum(j, 0)], 0)
+    return frames - k + 1
+
+
 def plan_reads(targets: np.ndarray, keyframes: np.ndarray) -> list[tuple[int, bool]]:
     """Cheapest way through sorted frame indices: ``[(target, seek_first), ...]``.
 
@@ -663,13 +679,11 @@ def plan_reads(targets: np.ndarray, keyframes: np.ndarray) -> list[tuple[int, bo
     >>> plan_reads(np.array([5, 100, 104]), np.array([0, 30, 60, 90]))
     [(5, False), (100, True), (104, False)]
     """
+    targets = np.asarray(targets, np.int64)
+    by_seek = seek_cost(targets, keyframes)
     plan, cur = [], 0
-    for n in np.asarray(targets, np.int64).tolist():
-        seek = False
-        if len(keyframes) and n > cur:
-            j = np.searchsorted(keyframes, n - SEEK_BACKOFF, side="right") - 1
-            k = int(keyframes[j]) if j >= 0 else 0
-            seek = n - k < n - cur
+    for n, cost in zip(targets.tolist(), by_seek.tolist(), strict=True):
+        seek = bool(len(keyframes)) and n > cur and cost < n - cur + 1
         plan.append((n, seek))
         cur = n + 1
     return plan
@@ -706,7 +720,7 @@ class VideoReader:
         self._fps = float(self._capture.get(cv2.CAP_PROP_FPS))
         if not self._fps > 0:
             raise SequenceFault("unreadable_frame", f"{path.name} has no frame rate")
-        self._keyframes = keyframe_indices(path)
+        self.keyframes = keyframe_indices(path)
         self._next = 0  # index of the next frame the capture will decode
 
     def frame_index(self, timestamp: float) -> int:
@@ -738,7 +752,7 @@ class VideoReader:
         if index and index[0] < self._next:
             raise ValueError("iter_frames reads forward only: open a new reader to go back")
         cap = self._capture
-        keyframes = self._keyframes if self._next == 0 else np.arange(0)
+        keyframes = self.keyframes if self._next == 0 else np.arange(0)
         plan = dict(plan_reads(np.unique(np.asarray(index, np.int64)), keyframes))
         last, frame = -1, None
         for n in index:

@@ -328,6 +328,16 @@ def test_stratified_groups():
         stratified_groups(3, 4, 1, rng)
 
 
+def test_stratified_groups_take_the_cheapest_frames_per_stratum():
+    rng = np.random.default_rng(0)
+    cost = np.array([5, 1, 9, 9, 2, 7, 3, 3.5, 8, 0, 6, 4])  # strata of 4
+    sel = stratified_groups(12, 3, 2, rng, cost=cost)
+    np.testing.assert_array_equal(sel[0], [1, 4, 9])  # the cheapest of each stratum
+    np.testing.assert_array_equal(sel[1], [0, 6, 11])  # then the next cheapest
+    tied = stratified_groups(12, 3, 1, rng, cost=np.zeros(12))
+    assert all(4 * k <= i < 4 * k + 4 for k, i in enumerate(tied[0]))
+
+
 def test_fixture_converts(converted):
     out, manifest, groups = converted
     names = {"seq_000", "seq_001", "seq_002", "seq_003", EVIL}
