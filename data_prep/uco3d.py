@@ -3,23 +3,24 @@
 Usage::
 
     python -m data_prep.uco3d --root UCO3D_ROOT --set-list all-categories --subset train \
-        --out DIR [--views K] [--groups-per-sequence G] [--size S] [--margin M] [--workers W] \
-        [--sequences-per-shard N] [--points P] [--no-alignment] [--limit N]
+        --out DIR [--views V] [--groups-per-sequence G] [--size S] [--margin M] [--workers W] \
+        [--sequences-per-shard N] [--points P] [--no-alignment] [--limit N] [--decode-threads T]
 
-What one sequence becomes (DESIGN sections 3 and 9): ``G`` shard samples, each a group of ``K``
-views picked by stratified temporal sampling (the annotated frames, sorted by timestamp, cut into
-``K`` equal strata; group ``g`` takes the ``g``-th frame of a per-stratum random permutation, so
-groups share no frame while a stratum has enough). Each view is undistorted, cropped and resized
-in one resampling: a square crop centred on the box of the undistorted mask, of side
-``(1 + 2 * margin) * max(box w, box h)``, stored at ``S x S``, with ``valid`` = 0 where the crop
-leaves the original frame. Cameras leave the one adapter
-(:func:`data_prep.uco3d_format.pytorch3d_ndc_to_opencv`) as OpenCV cameras of the undistorted
-pinhole image, and are expressed in the normalised sequence frame ``x_seq = scale * R_seq_src @
-(x_src - center_src)``: ``R_seq_src`` is the stored uCO3D alignment rotation (``R_a.T`` of
-``X_aligned = s * (X @ R_a + T_a)``; its ``s`` and ``T_a`` drop out of the normalisation), or the
-identity with ``--no-alignment`` (the no-PCA ablation), or the robust PCA frame where a sequence
-has no stored alignment; ``center_src`` and ``scale`` make the 10/90 %-quantile box of the
-segmented cloud centred with diagonal 1. ``points.npy`` holds up to ``P`` points of that cloud.
+What one sequence becomes: ``G`` shard samples (default 1) of ``V`` views each (default 24),
+picked by stratified temporal sampling (the annotated frames, sorted by timestamp, cut into ``V``
+equal strata; sample ``g`` takes the ``g``-th cheapest frame of each stratum to decode, ties in a
+random order seeded by the sequence name). The training loader draws its K views from the V on
+every visit. Each view is undistorted, cropped and resized in one resampling: a square crop
+centred on the box of the undistorted mask, of side ``(1 + 2 * margin) * max(box w, box h)``,
+stored at ``S x S``, with ``valid`` = 0 where the crop leaves the original frame. Cameras leave
+the one adapter (:func:`data_prep.uco3d_format.pytorch3d_ndc_to_opencv`) as OpenCV cameras of the
+undistorted pinhole image, and are expressed in the normalised sequence frame ``x_seq = scale *
+R_seq_src @ (x_src - center_src)``: ``R_seq_src`` is the stored uCO3D alignment rotation
+(``R_a.T`` of ``X_aligned = s * (X @ R_a + T_a)``; its ``s`` and ``T_a`` drop out of the
+normalisation), or the identity with ``--no-alignment`` (the no-PCA ablation), or the robust PCA
+frame where a sequence has no stored alignment; ``center_src`` and ``scale`` make the 10/90
+%-quantile box of the segmented cloud centred with diagonal 1. ``points.npy`` holds up to ``P``
+points of that cloud.
 
 Scale and robustness: the sorted sequence list is cut into shards of ``N`` sequences; shard ``i``
 is one unit of work (a process-pool task) written as ``{subset}-{i:06d}.tar.partial`` and renamed,
@@ -27,9 +28,13 @@ then recorded by ``parts/{subset}-{i:06d}.json``. A rerun skips every shard whos
 are in place and redoes the rest, so an interrupted run finishes with the same bytes as an
 uninterrupted one (sampling is seeded by sequence name, members have fixed tar metadata). A
 sequence with a missing cloud or video, an unreadable frame, an empty mask, malformed metadata or
-a path leaving the root is skipped and reported; the run goes on. ``manifest.json`` (written last)
-lists shards (with sha256), converted sequences and skipped ones with their reason. Nothing is
-written outside ``--out`` and no file name is derived from metadata (sample keys are sanitised).
+a path leaving the root is skipped and reported by kind; the run goes on. A fault of the whole
+run (a wrong root, set list or subset, metadata without the owner's tables and columns, the first
+:data:`PROBE_SEQUENCES` sequences all failing, nothing converted) raises
+:class:`ConversionError`: the command line prints one line and exits with status 2.
+``manifest.json`` (written last) lists shards (with sha256), converted sequences and skipped ones
+with their reason. Nothing is written outside ``--out`` and no file name is derived from metadata
+(sample keys are sanitised).
 """
 
 from __future__ import annotations

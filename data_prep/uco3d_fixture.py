@@ -13,7 +13,7 @@ Usage (tests call :func:`make_fixture`; the CLI makes bigger trees for rate meas
         --height 180 --width 240
     python -m data_prep.uco3d_fixture --root /tmp/fake_phone --sequences 1 --no-faults \
         --frames 200 --video-frames 720 --fps 30 --height 1080 --width 1920 --codec h264 \
-        --gop 45 --render-scale 4 --supersample 1
+        --gop 45 --mask-codec h264 --render-scale 4 --supersample 1 --val 0
 
 Every sequence films an ellipsoid (radii known, axis-aligned in the dataset's *aligned* frame)
 with an orbit of OpenCV cameras through a lens with non-trivial rational + thin-prism distortion.
@@ -21,12 +21,13 @@ What is stored is what uCO3D stores: the cloud and the cameras in an unaligned "
 (``x_raw = R_a @ (x_aligned / s - T_a)``, so ``X_aligned = s * (X_raw @ R_a + T_a)`` in the
 row-vector form of ``sequence_annots._alignment_*``), cameras as PyTorch3D NDC blobs, distortion
 as 12 OpenCV coefficients, RGB in ``rgb_video.mp4``, masks (probability x 255) in
-``mask_video.mkv`` (FFV1), the object cloud (with 2 % outliers) in ``segmented_point_cloud.ply``
-and the split in ``set_lists/set_lists_<name>.sqlite``. The RGB video is MPEG-4 part 2 written by
+``mask_video.mkv``, the object cloud (with 2 % outliers) in ``segmented_point_cloud.ply`` and the
+split in ``set_lists/set_lists_<name>.sqlite``. The RGB video is MPEG-4 part 2 written by
 OpenCV, or, with ``codec="h264"`` and an ``ffmpeg`` executable (on ``PATH`` or from the
 ``imageio-ffmpeg`` package), H.264 High profile with B-frames and a keyframe every ``gop``
-frames, as phone videos are. A video may hold more frames than are annotated
-(``video_frames``): the annotated ones are spread evenly over it, as uCO3D's 200 per video.
+frames, as phone videos are; the mask video is FFV1 (lossless) or, with ``mask_codec="h264"``,
+lossy H.264 of uCO3D's size. A video may hold more frames than are annotated (``video_frames``):
+the annotated ones are spread evenly over it, as uCO3D's 200 per video.
 
 Faults (``FAULTS``) make one sequence each: a deleted cloud, a video shorter than its
 annotations (unreadable frames), an all-zero mask video whose metadata still claims a mask, a
@@ -285,7 +286,9 @@ class _VideoWriter:
             cmd += ["-s", f"{W}x{H}", "-r", f"{fps}", "-i", "-", "-c:v", "libx264"]
             cmd += ["-profile:v", "high", "-preset", "veryfast", "-crf", "20", "-bf", "3"]
             cmd += ["-g", str(gop), "-keyint_min", str(gop), "-sc_threshold", "0"]
-            cmd += ["-pix_fmt", "yuv420p", "-movflags", "+faststart", str(path)]
+            cmd += ["-pix_fmt", "yuv420p"]
+            cmd += ["-movflags", "+faststart"] if path.suffix == ".mp4" else []
+            cmd += [str(path)]
             self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE)
         else:
             import cv2
@@ -326,6 +329,7 @@ def _make_sequence(
     rng: np.random.Generator,
     supersample: int,
     codec: str,
+    mask_codec: str,
     gop: int,
     render_scale: int,
 ) -> None:
@@ -356,7 +360,7 @@ def _make_sequence(
     rgb_writer = None
     if truth.fault != "missing_video":
         rgb_writer = _VideoWriter(seq_dir / "rgb_video.mp4", codec, fps, (H, W), gop)
-    mask_writer = _VideoWriter(seq_dir / "mask_video.mkv", "FFV1", fps, (H, W), gop)
+    mask_writer = _VideoWriter(seq_dir / "mask_video.mkv", mask_codec, fps, (H, W), gop)
     annotated = {int(v): f for f, v in enumerate(truth.video_frame)}
     rows = []
     for v in range(video_frames):
@@ -477,6 +481,7 @@ def make_fixture(
     set_list: str = "all-categories",
     supersample: int = 2,
     codec: str = "mp4v",
+    mask_codec: str = "FFV1",
     gop: int = 45,
     render_scale: int = 1,
     seed: int = 0,
@@ -497,6 +502,8 @@ def make_fixture(
         set_list: set-list name (``set_lists/set_lists_<set_list>.sqlite``).
         supersample: rays per pixel and axis (soft mask edges; 1 for big, fast trees).
         codec: RGB video codec, ``"mp4v"`` (OpenCV) or ``"h264"`` (needs ffmpeg).
+        mask_codec: mask video codec, ``"FFV1"`` (lossless, OpenCV) or ``"h264"`` (lossy, as
+            small as uCO3D's: its 0.16 TB of mask videos are ~1 MB per sequence).
         gop: keyframe interval of an ``h264`` video.
         render_scale: render at ``1 / render_scale`` of the size and upscale (big trees).
         seed: randomness of the geometry.
@@ -573,7 +580,7 @@ def make_fixture(
             R_cam_aligned=np.stack(Rs),
             t_cam_aligned=np.stack(ts),
         )
-        _make_sequence(root, db, truth, rng, supersample, codec, gop, render_scale)
+        _make_sequence(root, db, truth, rng, supersample, codec, mask_codec, gop, render_scale)
         truths[name] = truth
     db.commit()
     db.close()
@@ -607,6 +614,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--fps", type=float, default=10.0)
     p.add_argument("--supersample", type=int, default=2)
     p.add_argument("--codec", choices=("mp4v", "h264"), default="mp4v")
+    p.add_argument("--mask-codec", choices=("FFV1", "h264"), default="FFV1")
     p.add_argument("--gop", type=int, default=45, help="keyframe interval (h264)")
     p.add_argument("--render-scale", type=int, default=1)
     p.add_argument("--no-faults", action="store_true")
@@ -620,6 +628,7 @@ def main(argv: list[str] | None = None) -> None:
         num_frames=a.frames,
         video_frames=a.video_frames,
         codec=a.codec,
+        mask_codec=a.mask_codec,
         gop=a.gop,
         render_scale=a.render_scale,
         image_size_hw=(a.height, a.width),

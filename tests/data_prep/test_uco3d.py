@@ -739,3 +739,50 @@ def test_loader_draws_fresh_stratified_views_on_every_visit(fresh_views):
     batch = next(iter(dm.train_dataloader()))
     assert batch[schema.BATCH_IMAGE].shape == (2, 4, 3, 32, 32)
     assert batch[schema.BATCH_K].shape == (2, 4, 3, 3)
+
+
+# --------------------------------------------------------------- phone-like video (slow)
+
+
+@pytest.mark.slow
+def test_phone_like_video_one_pass_equals_the_owners_seeks_and_costs_less(tmp_path):
+    """1080p H.264 (High, B-frames, a keyframe every 45 frames), 200 annotated frames over 24 s
+    at 30 fps: the converter's reads equal uCO3D's own seeks and cost less CPU than them."""
+    from data_prep.uco3d_fixture import ffmpeg_executable
+
+    if ffmpeg_executable() is None:
+        pytest.skip("no ffmpeg with libx264 (PATH or imageio-ffmpeg)")
+    root = tmp_path / "phone"
+    make_fixture(
+        root,
+        num_sequences=1,
+        faults=(),
+        num_val=0,
+        num_frames=200,
+        video_frames=720,
+        fps=30.0,
+        image_size_hw=(1080, 1920),
+        supersample=1,
+        codec="h264",
+        gop=45,
+        render_scale=4,
+    )
+    (video,) = root.rglob("rgb_video.mp4")
+    np.testing.assert_array_equal(keyframe_indices(video), np.arange(0, 720, 45))
+    cfg = ConvertConfig(root=root, out=tmp_path / "out", size=256, workers=0)
+    manifest = convert(cfg, show_progress=False)
+    (entry,) = manifest["converted"]
+    frames = entry["frames"][0]
+    assert len(frames) == 24
+    stamps = [round(f * 720 / 200) / 30.0 for f in frames]
+
+    c0 = time.process_time()
+    with VideoReader(video, "video") as reader:
+        ours = list(reader.iter_frames(stamps))
+    one_pass = time.process_time() - c0
+    c0 = time.process_time()
+    theirs = [_seek_read(video, t) for t in stamps]
+    seeks = time.process_time() - c0
+    for a, b in zip(ours, theirs, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert one_pass < seeks, (one_pass, seeks)
