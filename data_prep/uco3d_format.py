@@ -634,7 +634,8 @@ def keyframe_indices(path: Path) -> np.ndarray:
     Reads the stream in OpenCV's raw mode (``CAP_PROP_FORMAT = -1``), where ``read`` returns
     the next encoded packet and ``CAP_PROP_LRF_HAS_KEY_FRAME`` says whether it holds a keyframe.
     Packet ``i`` is taken as frame ``i``: in decode order a keyframe of a closed GOP comes after
-    exactly the frames shown before it. Returns all indices when the build cannot tell.
+    exactly the frames shown before it. Empty when the OpenCV build cannot tell (then every gap
+    is decoded forward and no frame is preferred).
     """
     import cv2
 
