@@ -3,23 +3,24 @@
 Usage::
 
     python -m data_prep.uco3d --root UCO3D_ROOT --set-list all-categories --subset train \
-        --out DIR [--views K] [--groups-per-sequence G] [--size S] [--margin M] [--workers W] \
-        [--sequences-per-shard N] [--points P] [--no-alignment] [--limit N]
+        --out DIR [--views V] [--groups-per-sequence G] [--size S] [--margin M] [--workers W] \
+        [--sequences-per-shard N] [--points P] [--no-alignment] [--limit N] [--decode-threads T]
 
-What one sequence becomes (DESIGN sections 3 and 9): ``G`` shard samples, each a group of ``K``
-views picked by stratified temporal sampling (the annotated frames, sorted by timestamp, cut into
-``K`` equal strata; group ``g`` takes the ``g``-th frame of a per-stratum random permutation, so
-groups share no frame while a stratum has enough). Each view is undistorted, cropped and resized
-in one resampling: a square crop centred on the box of the undistorted mask, of side
-``(1 + 2 * margin) * max(box w, box h)``, stored at ``S x S``, with ``valid`` = 0 where the crop
-leaves the original frame. Cameras leave the one adapter
-(:func:`data_prep.uco3d_format.pytorch3d_ndc_to_opencv`) as OpenCV cameras of the undistorted
-pinhole image, and are expressed in the normalised sequence frame ``x_seq = scale * R_seq_src @
-(x_src - center_src)``: ``R_seq_src`` is the stored uCO3D alignment rotation (``R_a.T`` of
-``X_aligned = s * (X @ R_a + T_a)``; its ``s`` and ``T_a`` drop out of the normalisation), or the
-identity with ``--no-alignment`` (the no-PCA ablation), or the robust PCA frame where a sequence
-has no stored alignment; ``center_src`` and ``scale`` make the 10/90 %-quantile box of the
-segmented cloud centred with diagonal 1. ``points.npy`` holds up to ``P`` points of that cloud.
+What one sequence becomes: ``G`` shard samples (default 1) of ``V`` views each (default 24),
+picked by stratified temporal sampling (the annotated frames, sorted by timestamp, cut into ``V``
+equal strata; sample ``g`` takes the ``g``-th cheapest frame of each stratum to decode, ties in a
+random order seeded by the sequence name). The training loader draws its K views from the V on
+every visit. Each view is undistorted, cropped and resized in one resampling: a square crop
+centred on the box of the undistorted mask, of side ``(1 + 2 * margin) * max(box w, box h)``,
+stored at ``S x S``, with ``valid`` = 0 where the crop leaves the original frame. Cameras leave
+the one adapter (:func:`data_prep.uco3d_format.pytorch3d_ndc_to_opencv`) as OpenCV cameras of the
+undistorted pinhole image, and are expressed in the normalised sequence frame ``x_seq = scale *
+R_seq_src @ (x_src - center_src)``: ``R_seq_src`` is the stored uCO3D alignment rotation
+(``R_a.T`` of ``X_aligned = s * (X @ R_a + T_a)``; its ``s`` and ``T_a`` drop out of the
+normalisation), or the identity with ``--no-alignment`` (the no-PCA ablation), or the robust PCA
+frame where a sequence has no stored alignment; ``center_src`` and ``scale`` make the 10/90
+%-quantile box of the segmented cloud centred with diagonal 1. ``points.npy`` holds up to ``P``
+points of that cloud.
 
 Scale and robustness: the sorted sequence list is cut into shards of ``N`` sequences; shard ``i``
 is one unit of work (a process-pool task) written as ``{subset}-{i:06d}.tar.partial`` and renamed,
@@ -27,9 +28,13 @@ then recorded by ``parts/{subset}-{i:06d}.json``. A rerun skips every shard whos
 are in place and redoes the rest, so an interrupted run finishes with the same bytes as an
 uninterrupted one (sampling is seeded by sequence name, members have fixed tar metadata). A
 sequence with a missing cloud or video, an unreadable frame, an empty mask, malformed metadata or
-a path leaving the root is skipped and reported; the run goes on. ``manifest.json`` (written last)
-lists shards (with sha256), converted sequences and skipped ones with their reason. Nothing is
-written outside ``--out`` and no file name is derived from metadata (sample keys are sanitised).
+a path leaving the root is skipped and reported by kind; the run goes on. A fault of the whole
+run (a wrong root, set list or subset, metadata without the owner's tables and columns, the first
+:data:`PROBE_SEQUENCES` sequences all failing, nothing converted) raises
+:class:`ConversionError`: the command line prints one line and exits with status 2.
+``manifest.json`` (written last) lists shards (with sha256), converted sequences and skipped ones
+with their reason. Nothing is written outside ``--out`` and no file name is derived from metadata
+(sample keys are sanitised).
 """
 
 from __future__ import annotations
@@ -55,14 +60,17 @@ from typing import Any
 import numpy as np
 
 from data_prep.uco3d_format import (
+    MetadataError,
     SequenceAnnotation,
     SequenceFault,
     SetListIndex,
     UCO3DMetadata,
     VideoReader,
+    check_set_list,
     pytorch3d_ndc_to_opencv,
     read_ply_points,
     safe_join,
+    seek_cost,
     set_list_path,
     undistort_pixels,
     undistortion_maps,
@@ -70,6 +78,7 @@ from data_prep.uco3d_format import (
 from lightning_canon.data import schema
 
 __all__ = [
+    "ConversionError",
     "ConvertConfig",
     "convert",
     "convert_sequence",
@@ -86,8 +95,17 @@ PARTS = "parts"
 SET_LIST_INDEX = "set_list_index-{subset}.sqlite"
 MIN_MASK_PIXELS = 16
 MIN_CLOUD_POINTS = 16
+#: before the pool starts, sequences are tried from the front until one converts; when this
+#: many fail in a row the fault is the dataset's (or the command's), not theirs, and the run stops
+PROBE_SEQUENCES = 16
 _PARTIAL = ".partial"
 _PLAIN_NAME = re.compile(r"^[A-Za-z0-9_-]+$")
+
+
+class ConversionError(Exception):
+    """A fault of the whole run, not of one sequence: a wrong ``--root``, set list or subset, a
+    metadata schema other than uCO3D's, or a failure hitting every sequence. The command line
+    prints its message on one line and exits with status 2."""
 
 
 @dataclass(frozen=True)
@@ -99,8 +117,14 @@ class ConvertConfig:
         out: output folder (shards, ``parts/``, ``manifest.json``).
         set_list: set-list name, ``set_lists/set_lists_<set_list>.sqlite``.
         subset: subset of the set list ("train", "val").
-        views: K, views per group.
-        groups_per_sequence: G, groups (shard samples) per sequence.
+        views: V, views stored per shard sample (the training loader draws its K stratified
+            views from them on every visit); a sequence with fewer usable frames stores them all.
+        groups_per_sequence: G, shard samples per sequence (groups share no frame while a
+            stratum has enough).
+        min_views: a sequence with fewer usable annotated frames is skipped (``too_few_frames``).
+        cheap_frames: within each temporal stratum take the annotated frames that are cheapest
+            to decode (fewest frames between the keyframe a seek lands on and the frame, in both
+            videos) instead of random ones.
         size: stored crop size S (square).
         margin: crop padding on each side, as a fraction of the longer mask-box side.
         sequences_per_shard: sequences per shard (the unit of work and of resumption).
@@ -112,14 +136,18 @@ class ConvertConfig:
         jpeg_quality: JPEG quality of the stored RGB.
         seed: seed of frame selection and point subsampling (combined with the sequence name).
         workers: processes (0: convert in this process; not part of the resumable identity).
+        decode_threads: FFmpeg decoding threads per video capture (0: FFmpeg's default of one
+            per core; not part of the identity).
     """
 
     root: Path
     out: Path
     set_list: str = "all-categories"
     subset: str = "train"
-    views: int = 4
-    groups_per_sequence: int = 4
+    views: int = 24
+    groups_per_sequence: int = 1
+    min_views: int = 4
+    cheap_frames: bool = True
     size: int = 512
     margin: float = 0.5
     sequences_per_shard: int = 64
@@ -130,10 +158,11 @@ class ConvertConfig:
     jpeg_quality: int = 95
     seed: int = 0
     workers: int = 1
+    decode_threads: int = 1
 
     def identity(self) -> dict[str, Any]:
         """The fields that decide the shards' bytes (a resumed run must match them)."""
-        skip = {"root", "out", "workers"}
+        skip = {"root", "out", "workers", "decode_threads"}
         return {f.name: getattr(self, f.name) for f in fields(self) if f.name not in skip}
 
     def validate(self) -> None:
@@ -142,6 +171,10 @@ class ConvertConfig:
         set_list_path(self.root, self.set_list)  # validates the name
         if self.views < 1 or self.groups_per_sequence < 1 or self.size < 8:
             raise ValueError("need views >= 1, groups-per-sequence >= 1 and size >= 8")
+        if not 1 <= self.min_views <= self.views:
+            raise ValueError(f"need 1 <= min-views <= views, got {self.min_views}, {self.views}")
+        if self.decode_threads < 0:
+            raise ValueError(f"need decode-threads >= 0, got {self.decode_threads}")
         if self.margin < 0 or self.sequences_per_shard < 1 or self.points < 1:
             raise ValueError("need margin >= 0, sequences-per-shard >= 1 and points >= 1")
 
@@ -169,23 +202,28 @@ def _rng_for(sequence_name: str, seed: int) -> np.random.Generator:
 
 
 def stratified_groups(
-    num_frames: int, views: int, groups: int, rng: np.random.Generator
+    num_frames: int,
+    views: int,
+    groups: int,
+    rng: np.random.Generator,
+    cost: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Stratified temporal sampling with jitter: (G, K) indices into time-sorted frames.
+    """Stratified temporal sampling: (G, V) indices into time-sorted frames.
 
-    The frames are cut into ``views`` contiguous strata of (nearly) equal length; within each
-    stratum a random permutation is drawn and group ``g`` takes its entry ``g mod len``, so each
-    group has one frame per stratum and groups repeat a frame only when a stratum is shorter
-    than ``groups``.
+    The frames are cut into ``views`` contiguous strata of (nearly) equal length. Within each
+    stratum the frames are ranked, by ``cost`` when given (ties in random order), else in
+    random order, and group ``g`` takes rank ``g mod len``; so each group has one frame per
+    stratum, and groups repeat a frame only when a stratum is shorter than ``groups``.
 
     Args:
         num_frames: number of time-sorted frames, >= ``views``.
-        views: K.
+        views: V.
         groups: G.
         rng: generator (seeded by sequence name for determinism).
+        cost: (num_frames,) price of each frame (e.g. decodes to reach it), or None.
 
     Returns:
-        int64 (G, K) array, increasing along K.
+        int64 (G, V) array, increasing along V.
     """
     if num_frames < views:
         raise ValueError(f"need at least {views} frames, got {num_frames}")
@@ -194,6 +232,8 @@ def stratified_groups(
     for k in range(views):
         lo, hi = int(bounds[k]), int(bounds[k + 1])
         perm = lo + rng.permutation(hi - lo)
+        if cost is not None:
+            perm = perm[np.argsort(np.asarray(cost)[perm], kind="stable")]
         out[:, k] = perm[np.arange(groups) % len(perm)]
     return out
 
@@ -320,11 +360,11 @@ def _alignment_rotation(
     """Column-vector ``R_seq_src`` from the stored row-vector ``R_a`` (or None: PCA)."""
     if not use_alignment:
         return np.eye(3), "none"
-    if seq.alignment_rotation is None:
+    if seq.alignment_R is None:
         return None, "pca"
-    R = seq.alignment_rotation.T  # x_aligned = s * (R_a.T @ x + T_a)
+    R = seq.alignment_R.T  # x_aligned = s * (R_a.T @ x + T_a)
     if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
-        raise SequenceFault("bad_annotation", "alignment_rotation is not a rotation")
+        raise SequenceFault("bad_annotation", "_alignment_R is not a rotation")
     u, _, vt = np.linalg.svd(R)  # re-orthonormalise float32 storage noise
     return u @ vt, "stored"
 
@@ -357,8 +397,10 @@ def convert_sequence(
         for f in meta_db.frames(name)
         if f.frame_number in wanted and (f.mask_mass is None or f.mask_mass > 0)
     ]
-    if len(frames) < cfg.views:
-        raise SequenceFault("too_few_frames", f"{len(frames)} usable frames < {cfg.views} views")
+    if len(frames) < cfg.min_views:
+        raise SequenceFault(
+            "too_few_frames", f"{len(frames)} usable frames < {cfg.min_views} (--min-views)"
+        )
     points = read_ply_points(safe_join(cfg.root, seq.segmented_point_cloud_path, "point_cloud"))
     points = points[np.isfinite(points).all(axis=1)]
     if len(points) < MIN_CLOUD_POINTS:
@@ -369,18 +411,31 @@ def convert_sequence(
     R_seq_src, mode = _alignment_rotation(seq, cfg.alignment)
     frame = normalisation(points, R_seq_src)
     rng = _rng_for(name, cfg.seed)
-    selection = stratified_groups(len(frames), cfg.views, cfg.groups_per_sequence, rng)
-
+    num_views = min(cfg.views, len(frames))
     views: dict[int, tuple[np.ndarray, ...]] = {}
-    with VideoReader(video_path, "video") as rgb_video, VideoReader(mask_path, "mask_video") as mv:
-        for i in sorted(set(selection.ravel().tolist())):  # time order: forward seeks
+    threads = cfg.decode_threads
+    with (
+        VideoReader(video_path, "video", threads) as rgb_video,
+        VideoReader(mask_path, "mask_video", threads) as mask_video,
+    ):
+        cost = None
+        if cfg.cheap_frames:  # within a stratum, prefer the frames a seek reaches soonest
+            index = np.array([rgb_video.frame_index(f.timestamp) for f in frames])
+            cost = seek_cost(index, rgb_video.keyframes) + seek_cost(index, mask_video.keyframes)
+        selection = stratified_groups(
+            len(frames), num_views, cfg.groups_per_sequence, rng, cost=cost
+        )
+        needed = sorted(set(selection.ravel().tolist()))  # time order: one pass per video
+        stamps = [frames[i].timestamp for i in needed]
+        pairs = zip(
+            rgb_video.iter_frames(stamps), mask_video.iter_frames(stamps, channel=0), strict=True
+        )
+        for i, (rgb, mask) in zip(needed, pairs, strict=True):
             fr = frames[i]
-            rgb = rgb_video.read(fr.timestamp)
             if rgb.shape[:2] != tuple(fr.image_size_hw):
                 raise SequenceFault(
                     "bad_annotation", f"frame is {rgb.shape[:2]}, metadata says {fr.image_size_hw}"
                 )
-            mask = mv.read_channel(fr.timestamp, 0)
             if mask.shape != rgb.shape[:2]:
                 import cv2
 
@@ -412,7 +467,7 @@ def convert_sequence(
             meta=schema.SequenceMeta(
                 sequence_id=name,
                 category=seq.category or "",
-                num_views=cfg.views,
+                num_views=num_views,
                 image_size=(cfg.size, cfg.size),
                 frame_index=[frames[i].frame_number for i in idx],
                 num_frames=num_frames,
@@ -531,6 +586,8 @@ def _convert_shard(
         except SequenceFault as e:
             skipped.append({"sequence_name": name, "fault": e.kind, "reason": e.message})
             ok = False
+        except MetadataError:
+            raise  # the metadata as a whole is broken: no sequence would convert
         except Exception as e:  # a broken file must not end a 170k-sequence run
             skipped.append({"sequence_name": name, "fault": "error", "reason": repr(e)})
             ok = False
@@ -582,7 +639,7 @@ def _prepare_out(cfg: ConvertConfig) -> None:
         previous = json.loads(cfg_path.read_text())
         if previous != identity:
             diff = {k: (previous.get(k), v) for k, v in identity.items() if previous.get(k) != v}
-            raise SystemExit(
+            raise ConversionError(
                 f"{cfg.out} holds a conversion with other settings {diff} (old, new); "
                 "use another --out or delete it"
             )
@@ -610,6 +667,48 @@ def _read_manifest(out: Path) -> dict[str, Any]:
     return {"converter": "data_prep.uco3d", "schema_version": schema.SCHEMA_VERSION, "splits": {}}
 
 
+def _check_inputs(cfg: ConvertConfig) -> None:
+    """Refuse a wrong root, set list, subset or metadata schema before anything is written."""
+    metadata = Path(cfg.root) / "metadata.sqlite"
+    if not metadata.is_file():
+        raise ConversionError(f"--root {cfg.root} is not a uCO3D dataset root: no metadata.sqlite")
+    set_list = set_list_path(cfg.root, cfg.set_list)
+    if not set_list.is_file():
+        have = sorted(p.name for p in set_list.parent.glob("set_lists_*.sqlite"))
+        raise ConversionError(
+            f"--set-list {cfg.set_list}: no {set_list} (found: {', '.join(have) or 'none'})"
+        )
+    try:
+        UCO3DMetadata(metadata).close()  # checks the tables and columns read
+        check_set_list(set_list, cfg.subset)
+    except MetadataError as e:
+        raise ConversionError(str(e)) from e
+
+
+def _probe(cfg: ConvertConfig, names: Sequence[str]) -> None:
+    """Convert sequences from the front until one succeeds; stop the run if none of the first
+    :data:`PROBE_SEQUENCES` does (missing videos everywhere, a broken file, a wrong format)."""
+    meta_db, set_index = _open_inputs(cfg)
+    faults: list[tuple[str, str, str]] = []
+    for name in names[:PROBE_SEQUENCES]:
+        try:
+            convert_sequence(name, meta_db, set_index, cfg)
+            return
+        except SequenceFault as e:
+            faults.append((name, e.kind, e.message))
+        except MetadataError as e:
+            raise ConversionError(str(e)) from e
+        except Exception as e:
+            faults.append((name, "error", repr(e)))
+    if faults:
+        kinds = dict(Counter(kind for _, kind, _ in faults))
+        name, kind, message = faults[0]
+        raise ConversionError(
+            f"the first {len(faults)} sequences all failed {kinds}, e.g. {name!r}: {kind}: "
+            f"{message}"
+        )
+
+
 def convert(cfg: ConvertConfig, show_progress: bool = True) -> dict[str, Any]:
     """Run (or resume) the conversion of one subset into ``cfg.out``.
 
@@ -622,9 +721,16 @@ def convert(cfg: ConvertConfig, show_progress: bool = True) -> dict[str, Any]:
     """
     from tqdm import tqdm
 
-    cfg.validate()
+    try:
+        cfg.validate()
+    except ValueError as e:
+        raise ConversionError(str(e)) from e
+    _check_inputs(cfg)
     _prepare_out(cfg)
-    _, set_index = _open_inputs(cfg)
+    try:
+        _, set_index = _open_inputs(cfg)
+    except MetadataError as e:
+        raise ConversionError(str(e)) from e
     names = set_index.sequence_names()
     if cfg.limit is not None:
         names = names[: cfg.limit]
@@ -632,6 +738,8 @@ def convert(cfg: ConvertConfig, show_progress: bool = True) -> dict[str, Any]:
     tasks = [(i, names[i * n : (i + 1) * n]) for i in range((len(names) + n - 1) // n)]
     records = {i: r for i, _ in tasks if (r := _shard_done(cfg, i)) is not None}
     pending = [(i, chunk) for i, chunk in tasks if i not in records]
+    if not any(r["converted"] for r in records.values()):  # nothing known good yet: probe
+        _probe(cfg, [name for _, chunk in pending for name in chunk])
     bar = tqdm(
         total=sum(len(c) for _, c in pending),
         unit="seq",
@@ -681,6 +789,9 @@ def convert(cfg: ConvertConfig, show_progress: bool = True) -> dict[str, Any]:
                     break
     bar.close()
     elapsed = time.perf_counter() - start
+    if not any(r["converted"] for r in records.values()):
+        kinds = dict(Counter(s["fault"] for r in records.values() for s in r["skipped"]))
+        raise ConversionError(f"no sequence of {len(names)} converted (skipped by fault: {kinds})")
 
     ordered = [records[i] for i, _ in tasks]
     converted = [c for r in ordered for c in r["converted"]]
@@ -731,13 +842,20 @@ def _parse(argv: Sequence[str] | None) -> ConvertConfig:
     p.add_argument("--set-list", default="all-categories", help="set_lists_<name>.sqlite")
     p.add_argument("--subset", default="train", help="subset of the set list (train, val)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--views", type=int, default=4, help="K views per group")
-    p.add_argument("--groups-per-sequence", type=int, default=4, help="G groups per sequence")
+    p.add_argument("--views", type=int, default=24, help="V views stored per sample")
+    p.add_argument("--groups-per-sequence", type=int, default=1, help="G samples per sequence")
+    p.add_argument("--min-views", type=int, default=4, help="skip sequences with fewer frames")
+    p.add_argument(
+        "--random-frames",
+        action="store_true",
+        help="random frames per stratum, not the cheapest to decode",
+    )
     p.add_argument("--size", type=int, default=512, help="stored crop size S (square)")
     p.add_argument("--margin", type=float, default=0.5, help="crop padding per side / box side")
     p.add_argument("--sequences-per-shard", type=int, default=64)
     p.add_argument("--points", type=int, default=4096, help="max cloud points stored per group")
     p.add_argument("--workers", type=int, default=1, help="processes (0: in this process)")
+    p.add_argument("--decode-threads", type=int, default=1, help="FFmpeg threads per video")
     p.add_argument("--no-alignment", action="store_true", help="identity R_seq_src (no-PCA)")
     p.add_argument("--limit", type=int, default=None, help="first N sequences (sorted)")
     p.add_argument("--seed", type=int, default=0)
@@ -749,6 +867,8 @@ def _parse(argv: Sequence[str] | None) -> ConvertConfig:
         subset=a.subset,
         views=a.views,
         groups_per_sequence=a.groups_per_sequence,
+        min_views=a.min_views,
+        cheap_frames=not a.random_frames,
         size=a.size,
         margin=a.margin,
         sequences_per_shard=a.sequences_per_shard,
@@ -757,13 +877,18 @@ def _parse(argv: Sequence[str] | None) -> ConvertConfig:
         limit=a.limit,
         seed=a.seed,
         workers=a.workers,
+        decode_threads=a.decode_threads,
     )
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     """CLI entry point (see the module docstring)."""
     cfg = _parse(argv)
-    manifest = convert(cfg, show_progress=True)
+    try:
+        manifest = convert(cfg, show_progress=True)
+    except (ConversionError, MetadataError) as e:
+        print(f"python -m data_prep.uco3d: error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
     t = manifest["timing"]
     rate = t["this_run_sequences"] / t["this_run_seconds"] if t["this_run_seconds"] > 0 else 0.0
     print(

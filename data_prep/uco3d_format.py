@@ -1,17 +1,28 @@
 """Reader of the on-disk uCO3D layout, and the one camera adapter out of its conventions.
 
-Layout (DESIGN section 9; facebookresearch/uco3d ``orm_types.py``, ``uco3d_dataset.py``)::
+Layout, as defined by its owner (facebookresearch/uco3d: ``uco3d/dataset_utils/orm_types.py``,
+``orm_utils.py``, ``uco3d_dataset.py``, ``uco3d_frame_data_builder.py`` and the README)::
 
     ROOT/metadata.sqlite                    tables frame_annots, sequence_annots
-    ROOT/set_lists/set_lists_<name>.sqlite  table set_lists(sequence_name, frame_number, subset)
+    ROOT/set_lists/set_lists_<name>.sqlite  table set_lists(frame_number, sequence_name, subset)
     ROOT/<super_category>/<category>/<sequence>/rgb_video.mp4
                                                mask_video.mkv
                                                segmented_point_cloud.ply
 
-* Array columns are blobs of ``struct``-packed values in native (little-endian on every machine
-  uCO3D was exported on) byte order: ``float`` columns are float32 (``"f"``), ``int`` columns are
-  int32 (``"i"``); e.g. ``_viewpoint_R`` is 9 float32 row-major, ``_image_size`` is 2 int32
-  ``(H, W)``. A blob of float64 of the right count is accepted too.
+* The columns read here (all others are left alone) are, in ``frame_annots``:
+  ``sequence_name, frame_number, frame_timestamp, _image_size, _mask_mass, _viewpoint_R,
+  _viewpoint_T, _viewpoint_focal_length, _viewpoint_principal_point,
+  _viewpoint_colmap_distortion_coeffs``; in ``sequence_annots``: ``sequence_name, category,
+  super_category, _video_path, _mask_video_path, _segmented_point_cloud_path, _alignment_R,
+  _alignment_T, _alignment_scale``. :class:`UCO3DMetadata` checks that they all exist when it
+  opens the file: a missing table or column is a :class:`MetadataError` (the whole dataset is
+  unreadable), never a per-sequence fault.
+* Array columns are the owner's ``TupleTypeFactory`` blobs: ``struct``-packed values in native
+  byte order (little-endian on every machine uCO3D was exported on), ``float`` columns float32
+  (``"f"``), ``int`` columns int32 (``"i"``), matrices row-major: ``_viewpoint_R`` and
+  ``_alignment_R`` are 9 float32, ``_viewpoint_T`` / ``_alignment_T`` 3, focal length and
+  principal point 2, the distortion 12, ``_image_size`` 2 int32 ``(H, W)``. A blob of another
+  length is a ``bad_annotation`` of its sequence.
 * Cameras are PyTorch3D row-vector cameras in isotropic NDC: ``X_cam = X_world @ R + T`` with
   +X left, +Y up, +Z forward; ``focal_length`` and ``principal_point`` in NDC units of the
   shorter image side. :func:`pytorch3d_ndc_to_opencv` is the only place converted from.
@@ -19,17 +30,19 @@ Layout (DESIGN section 9; facebookresearch/uco3d ``orm_types.py``, ``uco3d_datas
   so they are OpenCV's 12-vector of the rational + thin-prism model in OpenCV's order
   ``(k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4)`` (not ``k1..k6, p1, p2``), relative to the
   pinhole intrinsics of the original frame.
-* ``alignment_rotation`` / ``_translation`` / ``_scale`` (per sequence) map the reconstruction to
-  the dataset's object-centric frame, row-vector form: ``X_aligned = s * (X @ R_a + T_a)``;
-  with column vectors that is ``x_aligned = s * (R_a.T @ x + T_a)``.
-* Frames live in the videos only; a frame is the video frame at ``frame_timestamp`` seconds
-  (``cv2.CAP_PROP_POS_MSEC`` seek, as the uCO3D loader does). The mask video holds the
-  foreground probability times 255 in every channel.
+* ``_alignment_R`` / ``_alignment_T`` / ``_alignment_scale`` (per sequence) map the
+  reconstruction to the dataset's object-centric frame, row-vector form:
+  ``X_aligned = s * (X @ R_a + T_a)``; with column vectors ``x_aligned = s * (R_a.T @ x + T_a)``.
+  ``R_a`` and ``T_a`` may be NULL (no alignment); ``_alignment_scale`` is NOT NULL.
+* Frames live in the videos only; a frame is the video frame shown at ``frame_timestamp``
+  seconds (the uCO3D loader seeks it with ``cv2.CAP_PROP_POS_MSEC``). :class:`VideoReader`
+  decodes each video once, front to back, and keeps the frames asked for. The mask video holds
+  the foreground probability times 255 in every channel.
 
-Pixel convention here is the project's (DESIGN section 3): continuous coordinates, pixel centres
-at integer + 0.5. PyTorch3D NDC and COLMAP agree with it; OpenCV's image functions put pixel
-centres on integers, so intrinsics are shifted by half a pixel on the way into ``cv2`` (the
-uCO3D loader skips that shift, a 0.5 px error).
+Pixel convention here is the project's: continuous coordinates, pixel centres at integer + 0.5.
+PyTorch3D NDC and COLMAP agree with it; OpenCV's image functions put pixel centres on integers,
+so intrinsics are shifted by half a pixel on the way into ``cv2`` (the uCO3D loader skips that
+shift, a 0.5 px error).
 """
 
 from __future__ import annotations
@@ -38,9 +51,11 @@ import math
 import os
 import sqlite3
 import struct
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 
 import numpy as np
 
@@ -49,19 +64,30 @@ __all__ = [
     "FRAME_TABLE",
     "SEQUENCE_TABLE",
     "SET_LISTS_TABLE",
+    "FRAME_COLUMNS",
+    "SEQUENCE_COLUMNS",
+    "SET_LIST_COLUMNS",
     "FrameAnnotation",
+    "MetadataError",
     "SequenceAnnotation",
     "SequenceFault",
     "SetListIndex",
     "UCO3DMetadata",
+    "SEEK_BACKOFF",
     "VideoReader",
     "decode_blob",
     "distort_normalized",
     "encode_blob",
+    "keyframe_indices",
+    "open_capture",
+    "plan_reads",
     "opencv_to_pytorch3d_ndc",
     "pytorch3d_ndc_to_opencv",
     "read_ply_points",
+    "check_columns",
+    "check_set_list",
     "safe_join",
+    "seek_cost",
     "set_list_path",
     "undistort_pixels",
     "undistortion_maps",
@@ -73,7 +99,8 @@ SEQUENCE_TABLE = "sequence_annots"
 SET_LISTS_TABLE = "set_lists"
 DISTORTION_ORDER = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4")
 
-_FRAME_COLUMNS = (
+FRAME_COLUMNS = (
+    "sequence_name",
     "frame_number",
     "frame_timestamp",
     "_image_size",
@@ -85,17 +112,23 @@ _FRAME_COLUMNS = (
     "_viewpoint_colmap_distortion_coeffs",
     "_viewpoint_intrinsics_format",
 )
-_SEQUENCE_COLUMNS = (
+SEQUENCE_COLUMNS = (
     "sequence_name",
     "category",
     "super_category",
     "_video_path",
     "_mask_video_path",
     "_segmented_point_cloud_path",
-    "alignment_rotation",
-    "alignment_translation",
-    "alignment_scale",
+    "_alignment_R",
+    "_alignment_T",
+    "_alignment_scale",
 )
+SET_LIST_COLUMNS = ("sequence_name", "frame_number", "subset")
+
+
+class MetadataError(Exception):
+    """The metadata or a set list is unreadable as a whole (a missing table or column, a broken
+    sqlite file): nothing can be converted, so the converter stops instead of skipping."""
 
 
 class SequenceFault(Exception):
@@ -117,29 +150,27 @@ class SequenceFault(Exception):
 
 
 def decode_blob(blob: bytes | None, count: int, kind: str = "f") -> np.ndarray | None:
-    """Unpack a uCO3D array blob into a flat float64/int64 array of ``count`` values.
+    """Unpack an array blob of uCO3D's ``TupleTypeFactory`` into a flat array of ``count`` values.
 
     Args:
         blob: the column value (``None`` for SQL NULL).
         count: expected number of values (9 for a 3x3 rotation, 12 for the distortion, ...).
-        kind: ``"f"`` for float columns, ``"i"`` for int columns.
+        kind: ``"f"`` (float32) for float columns, ``"i"`` (int32) for int columns.
 
     Returns:
         ``None`` for NULL, else the values (float64 for ``"f"``, int64 for ``"i"``).
 
     Raises:
-        SequenceFault: the blob has neither 4 nor 8 bytes per value.
+        SequenceFault: ``bad_annotation`` if the blob is not ``4 * count`` bytes.
     """
     if blob is None:
         return None
+    if not isinstance(blob, (bytes, bytearray, memoryview)):
+        raise SequenceFault("bad_annotation", f"expected a blob of {count} values, got {blob!r}")
     blob = bytes(blob)
-    if len(blob) == 4 * count:
-        fmt = "<" + kind * count
-    elif len(blob) == 8 * count:
-        fmt = "<" + ("d" if kind == "f" else "q") * count
-    else:
+    if len(blob) != 4 * count:
         raise SequenceFault("bad_annotation", f"blob of {len(blob)} bytes for {count} values")
-    values = struct.unpack(fmt, blob)
+    values = struct.unpack("<" + kind * count, blob)
     return np.asarray(values, dtype=np.float64 if kind == "f" else np.int64)
 
 
@@ -190,9 +221,9 @@ class SequenceAnnotation:
         category: LVIS category.
         super_category: super-category.
         video_path, mask_video_path, segmented_point_cloud_path: relative to the dataset root.
-        alignment_rotation: (3, 3) row-vector ``R_a`` or None.
-        alignment_translation: (3,) ``T_a`` or None.
-        alignment_scale: ``s`` or None.
+        alignment_R: (3, 3) row-vector ``R_a`` (``_alignment_R``) or None.
+        alignment_T: (3,) ``T_a`` (``_alignment_T``) or None.
+        alignment_scale: ``s`` (``_alignment_scale``) or None.
     """
 
     sequence_name: str
@@ -201,15 +232,35 @@ class SequenceAnnotation:
     video_path: str | None
     mask_video_path: str | None
     segmented_point_cloud_path: str | None
-    alignment_rotation: np.ndarray | None
-    alignment_translation: np.ndarray | None
+    alignment_R: np.ndarray | None
+    alignment_T: np.ndarray | None
     alignment_scale: float | None
 
 
-def _connect_read_only(path: Path) -> sqlite3.Connection:
+def _connect_read_only(path: Path, what: str) -> sqlite3.Connection:
     if not path.is_file():
-        raise FileNotFoundError(f"no such sqlite file: {path}")
-    return sqlite3.connect(f"file:{path.resolve()}?mode=ro", uri=True)
+        raise MetadataError(f"no {what} at {path}")
+    try:
+        db = sqlite3.connect(f"file:{path.resolve()}?mode=ro", uri=True)
+        db.execute("SELECT name FROM sqlite_master LIMIT 1").fetchall()
+    except sqlite3.Error as e:
+        raise MetadataError(f"{what} {path} is not a readable sqlite file: {e}") from e
+    return db
+
+
+def check_columns(
+    db: sqlite3.Connection, table: str, columns: tuple[str, ...], where: Path
+) -> None:
+    """Raise :class:`MetadataError` naming ``table`` or its columns absent from ``db``."""
+    present = {str(r[1]).lower() for r in db.execute(f"PRAGMA table_info({table})")}
+    if not present:
+        raise MetadataError(f"{where.name} has no table {table!r} (not the uCO3D schema)")
+    missing = [c for c in columns if c.lower() not in present]
+    if missing:
+        raise MetadataError(
+            f"{where.name} table {table!r} lacks column(s) {', '.join(missing)} "
+            "(not the uCO3D schema of facebookresearch/uco3d orm_types.py)"
+        )
 
 
 class UCO3DMetadata:
@@ -217,26 +268,39 @@ class UCO3DMetadata:
 
     Args:
         path: the ``metadata.sqlite`` file.
+
+    Raises:
+        MetadataError: the file is missing or unreadable, or a table or column read here is
+            absent (checked once, on opening).
     """
 
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = Path(path)
-        self._db = _connect_read_only(self.path)
+        self._db = _connect_read_only(self.path, "uCO3D metadata")
+        check_columns(self._db, SEQUENCE_TABLE, SEQUENCE_COLUMNS, self.path)
+        check_columns(self._db, FRAME_TABLE, FRAME_COLUMNS, self.path)
 
     def close(self) -> None:
         self._db.close()
 
+    def _query(self, sql: str, args: tuple) -> list[tuple]:
+        try:
+            return self._db.execute(sql, args).fetchall()
+        except sqlite3.Error as e:  # the file itself is broken: every sequence would fail
+            raise MetadataError(f"{self.path.name}: {type(e).__name__}: {e}") from e
+
     def sequence(self, name: str) -> SequenceAnnotation:
         """The sequence row; raises :class:`SequenceFault` if absent or malformed."""
-        row = self._db.execute(
-            f"SELECT {', '.join(_SEQUENCE_COLUMNS)} FROM {SEQUENCE_TABLE} WHERE sequence_name = ?",
+        rows = self._query(
+            f"SELECT {', '.join(SEQUENCE_COLUMNS)} FROM {SEQUENCE_TABLE} WHERE sequence_name = ?",
             (name,),
-        ).fetchone()
-        if row is None:
+        )
+        if not rows:
             raise SequenceFault("bad_annotation", f"no {SEQUENCE_TABLE} row")
-        d = dict(zip(_SEQUENCE_COLUMNS, row, strict=True))
-        rot = decode_blob(d["alignment_rotation"], 9)
-        trans = decode_blob(d["alignment_translation"], 3)
+        d = dict(zip(SEQUENCE_COLUMNS, rows[0], strict=True))
+        rot = decode_blob(d["_alignment_R"], 9)
+        trans = decode_blob(d["_alignment_T"], 3)
+        scale = d["_alignment_scale"]
         return SequenceAnnotation(
             sequence_name=d["sequence_name"],
             category=d["category"],
@@ -244,34 +308,41 @@ class UCO3DMetadata:
             video_path=d["_video_path"],
             mask_video_path=d["_mask_video_path"],
             segmented_point_cloud_path=d["_segmented_point_cloud_path"],
-            alignment_rotation=None if rot is None else rot.reshape(3, 3),
-            alignment_translation=trans,
-            alignment_scale=None if d["alignment_scale"] is None else float(d["alignment_scale"]),
+            alignment_R=None if rot is None else rot.reshape(3, 3),
+            alignment_T=trans,
+            alignment_scale=None if scale is None else float(scale),
         )
 
     def frames(self, name: str) -> list[FrameAnnotation]:
         """All annotated frames of a sequence with a camera, sorted by (timestamp, number)."""
-        rows = self._db.execute(
-            f"SELECT {', '.join(_FRAME_COLUMNS)} FROM {FRAME_TABLE} WHERE sequence_name = ?",
+        rows = self._query(
+            f"SELECT {', '.join(FRAME_COLUMNS)} FROM {FRAME_TABLE} WHERE sequence_name = ?",
             (name,),
-        ).fetchall()
+        )
         frames = []
         for row in rows:
-            d = dict(zip(_FRAME_COLUMNS, row, strict=True))
+            d = dict(zip(FRAME_COLUMNS, row, strict=True))
             if d["_viewpoint_R"] is None or d["frame_timestamp"] is None:
                 continue  # no camera or no timestamp: unusable, as in the uCO3D loader
             size = decode_blob(d["_image_size"], 2, "i")
             dist = decode_blob(d["_viewpoint_colmap_distortion_coeffs"], 12)
+            focal = decode_blob(d["_viewpoint_focal_length"], 2)
+            pp = decode_blob(d["_viewpoint_principal_point"], 2)
+            T = decode_blob(d["_viewpoint_T"], 3)
+            if size is None or focal is None or pp is None or T is None:
+                raise SequenceFault(
+                    "bad_annotation", f"frame {d['frame_number']}: camera or size is NULL"
+                )
             frames.append(
                 FrameAnnotation(
                     frame_number=int(d["frame_number"]),
                     timestamp=float(d["frame_timestamp"]),
-                    image_size_hw=(int(size[0]), int(size[1])) if size is not None else (0, 0),
+                    image_size_hw=(int(size[0]), int(size[1])),
                     mask_mass=None if d["_mask_mass"] is None else float(d["_mask_mass"]),
                     R=decode_blob(d["_viewpoint_R"], 9).reshape(3, 3),
-                    T=decode_blob(d["_viewpoint_T"], 3),
-                    focal_length=decode_blob(d["_viewpoint_focal_length"], 2),
-                    principal_point=decode_blob(d["_viewpoint_principal_point"], 2),
+                    T=T,
+                    focal_length=focal,
+                    principal_point=pp,
                     distortion=np.zeros(12) if dist is None else dist,
                     intrinsics_format=d["_viewpoint_intrinsics_format"],
                 )
@@ -285,6 +356,28 @@ def set_list_path(root: str | os.PathLike, set_list: str) -> Path:
     if not set_list or any(c in set_list for c in "/\\") or set_list.startswith("."):
         raise ValueError(f"set list name must be a plain name, got {set_list!r}")
     return Path(root) / "set_lists" / f"set_lists_{set_list}.sqlite"
+
+
+def check_set_list(set_list_file: Path, subset: str) -> None:
+    """Raise :class:`MetadataError` unless ``set_list_file`` is a set list holding ``subset``.
+
+    The error names the subsets the file does hold. (The ``subset`` column has no index in the
+    release, so an absent subset costs one scan of the table.)
+    """
+    db = _connect_read_only(set_list_file, "set list")
+    try:
+        check_columns(db, SET_LISTS_TABLE, SET_LIST_COLUMNS, set_list_file)
+        query = f"SELECT 1 FROM {SET_LISTS_TABLE} WHERE subset = ? LIMIT 1"
+        if db.execute(query, (subset,)).fetchone() is None:
+            rows = db.execute(f"SELECT DISTINCT subset FROM {SET_LISTS_TABLE}").fetchall()
+            have = ", ".join(sorted(str(r[0]) for r in rows)) or "none"
+            raise MetadataError(
+                f"subset {subset!r} is not in {set_list_file.name} (it has: {have})"
+            )
+    except sqlite3.Error as e:
+        raise MetadataError(f"{set_list_file.name}: {type(e).__name__}: {e}") from e
+    finally:
+        db.close()
 
 
 class SetListIndex:
@@ -305,12 +398,11 @@ class SetListIndex:
         self.index_path = index_path
         if not index_path.is_file():
             self._build(set_list_file, subset, index_path)
-        self._db = _connect_read_only(index_path)
+        self._db = _connect_read_only(index_path, "set-list index")
 
     @staticmethod
     def _build(set_list_file: Path, subset: str, index_path: Path) -> None:
-        src = _connect_read_only(set_list_file)
-        src.close()  # only checks it exists and opens
+        _connect_read_only(set_list_file, "set list").close()
         partial = index_path.with_name(index_path.name + ".partial")
         partial.unlink(missing_ok=True)
         db = sqlite3.connect(partial)
@@ -324,6 +416,8 @@ class SetListIndex:
             db.execute("CREATE INDEX frames_by_sequence ON frames(sequence_name)")
             db.commit()
             db.execute("DETACH DATABASE src")
+        except sqlite3.Error as e:
+            raise MetadataError(f"{set_list_file.name}: {type(e).__name__}: {e}") from e
         finally:
             db.close()
         os.replace(partial, index_path)
@@ -513,69 +607,179 @@ def undistortion_maps(
 
 # ----------------------------------------------------------------------------------- video
 
+#: OpenCV's seek (``cv2.CAP_PROP_POS_FRAMES``/``_MSEC``) lands on the keyframe at or before
+#: ``target - 16`` and decodes forward from there (``CvCapture_FFMPEG::seek``).
+SEEK_BACKOFF = 16
+
+
+def open_capture(path: Path, threads: int = 1) -> Any:
+    """``cv2.VideoCapture`` on the FFmpeg backend with at most ``threads`` decoding threads.
+
+    FFmpeg's decoder otherwise starts one thread per core in every capture, so ``W`` converter
+    workers on a ``W``-core machine would run ``W x W`` threads. ``cv2.CAP_PROP_N_THREADS`` is an
+    open-time parameter of the FFmpeg backend (OpenCV >= 4.8); where the installed OpenCV lacks
+    it the capture is opened without the cap. ``threads <= 0`` keeps FFmpeg's default.
+    """
+    import cv2
+
+    params: list[int] = []
+    if threads > 0 and hasattr(cv2, "CAP_PROP_N_THREADS"):
+        params = [cv2.CAP_PROP_N_THREADS, int(threads)]
+    return cv2.VideoCapture(str(path), cv2.CAP_FFMPEG, params)
+
+
+def keyframe_indices(path: Path) -> np.ndarray:
+    """Indices of the keyframes of a video, from its packets alone (no decoding).
+
+    Reads the stream in OpenCV's raw mode (``CAP_PROP_FORMAT = -1``), where ``read`` returns
+    the next encoded packet and ``CAP_PROP_LRF_HAS_KEY_FRAME`` says whether it holds a keyframe.
+    Packet ``i`` is taken as frame ``i``: in decode order a keyframe of a closed GOP comes after
+    exactly the frames shown before it. Empty when the OpenCV build cannot tell (then every gap
+    is decoded forward and no frame is preferred).
+    """
+    import cv2
+
+    if not hasattr(cv2, "CAP_PROP_LRF_HAS_KEY_FRAME"):
+        return np.arange(0)
+    cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG, [cv2.CAP_PROP_FORMAT, -1])
+    keys = []
+    try:
+        i = 0
+        while cap.grab():
+            if cap.get(cv2.CAP_PROP_LRF_HAS_KEY_FRAME):
+                keys.append(i)
+            i += 1
+    finally:
+        cap.release()
+    return np.asarray(keys, np.int64)
+
+
+def seek_cost(frames: np.ndarray, keyframes: np.ndarray) -> np.ndarray:
+    """Frames decoded to reach each of ``frames`` by a seek: ``n - k + 1``, ``k`` the last
+    keyframe at or before ``n - SEEK_BACKOFF`` (zeros when the keyframes are unknown).
+
+    >>> seek_cost(np.array([10, 16, 61, 100]), np.array([0, 45, 90]))
+    array([11, 17, 17, 56])
+    """
+    frames = np.asarray(frames, np.int64)
+    if len(keyframes) == 0:
+        return np.zeros(len(frames), np.int64)
+    j = np.searchsorted(keyframes, frames - SEEK_BACKOFF, side="right") - 1
+    k = np.where(j >= 0, np.asarray(keyframes)[np.maximum(j, 0)], 0)
+    return frames - k + 1
+
+
+def plan_reads(targets: np.ndarray, keyframes: np.ndarray) -> list[tuple[int, bool]]:
+    """Cheapest way through sorted frame indices: ``[(target, seek_first), ...]``.
+
+    Reaching ``n`` from the next undecoded frame ``cur`` costs ``n - cur + 1`` decodes forward,
+    or ``n - k + 1`` after a seek, ``k`` the last keyframe at or before ``n - SEEK_BACKOFF``
+    (what OpenCV's seek decodes). Each target takes the cheaper; without keyframe information
+    (``keyframes`` empty) every target is read forward.
+
+    >>> plan_reads(np.array([5, 100, 104]), np.array([0, 30, 60, 90]))
+    [(5, False), (100, True), (104, False)]
+    """
+    targets = np.asarray(targets, np.int64)
+    by_seek = seek_cost(targets, keyframes)
+    plan, cur = [], 0
+    for n, cost in zip(targets.tolist(), by_seek.tolist(), strict=True):
+        seek = bool(len(keyframes)) and n > cur and cost < n - cur + 1
+        plan.append((n, seek))
+        cur = n + 1
+    return plan
+
 
 class VideoReader:
-    """Frames of one video by timestamp (seconds), as uCO3D's loader seeks them.
+    """The frames of one video shown at given timestamps, decoded in one pass, front to back.
 
-    ``cv2.CAP_PROP_POS_MSEC`` seeks go to frame ``floor(t * fps + 0.5)`` (OpenCV's own rule) and
-    decode forward from the previous keyframe, which costs tens of frame decodes each. Requests
-    in increasing time that land at most ``sequential_frames`` ahead of the current position are
-    therefore served by decoding forward (``grab``) to that same frame instead of seeking.
+    The frame at ``t`` seconds is frame ``floor(t * fps + 0.5)``, the one
+    ``cv2.CAP_PROP_POS_MSEC`` seeks to (the uCO3D loader's reads). All frames a sequence needs are
+    asked for at once (:meth:`iter_frames`): frames in between are decoded without colour
+    conversion (``grab``), and a gap that a keyframe makes cheaper to jump is jumped with a seek
+    (:func:`plan_reads`); the video is never decoded past the last frame asked for.
 
     Args:
         path: the video file.
         what: name used in fault messages ("video", "mask_video").
-        sequential_frames: read forward instead of seeking for gaps up to this many frames.
+        threads: FFmpeg decoding threads of the capture (see :func:`open_capture`).
 
     Raises:
         SequenceFault: ``missing_<what>`` if the file is absent or cannot be opened.
     """
 
-    def __init__(self, path: Path, what: str, sequential_frames: int = 32) -> None:
+    def __init__(self, path: Path, what: str, threads: int = 1) -> None:
         import cv2
 
         self.path = path
         self.what = what
-        self.sequential_frames = sequential_frames
         if not path.is_file():
             raise SequenceFault(f"missing_{what}", f"{path.name} not found")
-        self._capture = cv2.VideoCapture(str(path))
+        self._capture = open_capture(path, threads)
         if not self._capture.isOpened():
             raise SequenceFault(f"missing_{what}", f"{path.name} cannot be opened")
         self._fps = float(self._capture.get(cv2.CAP_PROP_FPS))
+        if not self._fps > 0:
+            raise SequenceFault("unreadable_frame", f"{path.name} has no frame rate")
+        self.keyframes = keyframe_indices(path)
+        self._next = 0  # index of the next frame the capture will decode
 
-    def _read_bgr(self, timestamp: float) -> np.ndarray:
-        import cv2
-
+    def frame_index(self, timestamp: float) -> int:
+        """The index of the frame shown at ``timestamp`` seconds."""
         if not math.isfinite(timestamp) or timestamp < 0:
             raise SequenceFault("unreadable_frame", f"bad timestamp {timestamp}")
-        cap = self._capture
-        target = int(timestamp * self._fps + 0.5) if self._fps > 0 else -1
-        gap = target - int(cap.get(cv2.CAP_PROP_POS_FRAMES))  # frames to skip before target
-        ok = True
-        if target >= 0 and 0 <= gap <= self.sequential_frames:
-            for _ in range(gap):
-                ok = ok and cap.grab()
-        else:
-            cap.set(cv2.CAP_PROP_POS_MSEC, timestamp * 1000.0)
-        frame = None
-        if ok:
-            ok, frame = cap.read()
-        if not ok or frame is None:
-            raise SequenceFault(
-                "unreadable_frame", f"{self.path.name} has no frame at {timestamp:.3f} s"
-            )
-        return frame
+        return int(math.floor(timestamp * self._fps + 0.5))
 
-    def read(self, timestamp: float) -> np.ndarray:
-        """The RGB uint8 (H, W, 3) frame at ``timestamp``; raises ``unreadable_frame``."""
+    def iter_frames(
+        self, timestamps: Sequence[float], channel: int | None = None
+    ) -> Iterator[np.ndarray]:
+        """Yield the frame at each of ``timestamps`` (non-decreasing; repeats allowed).
+
+        Args:
+            timestamps: seconds from the start, sorted.
+            channel: None for RGB uint8 (H, W, 3); an RGB channel index for uint8 (H, W)
+                (masks: 0).
+
+        Raises:
+            SequenceFault: ``unreadable_frame`` if a frame cannot be decoded (e.g. the video is
+                shorter than its annotations).
+            ValueError: the timestamps go backwards, or a previous call read past them.
+        """
         import cv2
 
-        return cv2.cvtColor(self._read_bgr(timestamp), cv2.COLOR_BGR2RGB)
-
-    def read_channel(self, timestamp: float, channel: int = 0) -> np.ndarray:
-        """One RGB channel, uint8 (H, W), of the frame at ``timestamp`` (masks: channel 0)."""
-        return np.ascontiguousarray(self._read_bgr(timestamp)[..., 2 - channel])
+        index = [self.frame_index(t) for t in timestamps]
+        if any(b < a for a, b in zip(index, index[1:], strict=False)):
+            raise ValueError("iter_frames needs non-decreasing timestamps")
+        if index and index[0] < self._next:
+            raise ValueError("iter_frames reads forward only: open a new reader to go back")
+        cap = self._capture
+        keyframes = self.keyframes if self._next == 0 else np.arange(0)
+        plan = dict(plan_reads(np.unique(np.asarray(index, np.int64)), keyframes))
+        last, frame = -1, None
+        for n in index:
+            if n != last:
+                ok = True
+                if plan[n]:
+                    ok = cap.set(cv2.CAP_PROP_POS_FRAMES, n)
+                    self._next = n
+                while ok and self._next < n:
+                    ok = cap.grab()  # decode without the colour conversion
+                    self._next += 1
+                bgr = None
+                if ok:
+                    ok, bgr = cap.read()
+                    self._next += 1
+                if not ok or bgr is None:
+                    raise SequenceFault(
+                        "unreadable_frame",
+                        f"{self.path.name} has no frame {n} ({n / self._fps:.3f} s)",
+                    )
+                if channel is None:
+                    frame = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+                else:
+                    frame = np.ascontiguousarray(bgr[..., 2 - channel])
+                last = n
+            yield frame
 
     def close(self) -> None:
         self._capture.release()
