@@ -18,9 +18,14 @@ Stream of one reader (one DataLoader worker of one rank)::
   samples ``j`` with ``j % n == p`` (and ``j < max_groups``).
 * **Safety**: :func:`lightning_canon.data.schema.decode_sample` refuses pickles and unknown types
   (:class:`~lightning_canon.data.schema.UnsafeShardError` propagates: a shard holding one is
-  refused). A corrupt member (bad JPEG, truncated tar, missing member, a NaN or infinity in a
-  camera or the cloud) skips that sample or the rest of that shard with a
-  :class:`CorruptSampleWarning`, counted in a :class:`SkipCounter` shared by all workers.
+  refused). A corrupt member (bad JPEG, truncated tar, missing member, a value of the wrong
+  shape, a NaN or infinity in any decoded member) skips that sample or the rest of that shard
+  with a :class:`CorruptSampleWarning`, counted by kind in a :class:`SkipCounter` shared by all
+  workers.
+* **Manifests**: :func:`expand_shards` holds the shards against their folder's
+  ``manifest.json`` (:func:`lightning_canon.data.manifest.check_shards`): a disagreement is a
+  :class:`~lightning_canon.data.manifest.ManifestError`, a folder without a manifest a
+  :class:`~lightning_canon.data.manifest.ManifestWarning`.
 """
 
 from __future__ import annotations
@@ -41,8 +46,10 @@ import webdataset as wds
 from torch.utils.data import IterableDataset
 
 from lightning_canon.data import schema
+from lightning_canon.data.manifest import ManifestWarning, check_shards
 
 __all__ = [
+    "SKIP_KINDS",
     "CorruptSampleWarning",
     "GroupStream",
     "SkipCounter",
@@ -60,38 +67,78 @@ BatchTransform = Callable[[Example, np.random.Generator], Example]
 #: consecutive failures after which a stream gives up (something systematic, not a bad member)
 MAX_CONSECUTIVE_SKIPS = 200
 
+#: why a sample was skipped, by kind
+SKIP_KINDS = {
+    "non_finite": "a NaN or infinity in a decoded member",
+    "malformed": "a missing, undecodable or malformed member",
+    "unreadable": "shard data that could not be read (truncated or broken tar)",
+}
+_KINDS = tuple(SKIP_KINDS)
+_EXAMPLE_BYTES = 240  # per kind, the first skip's message
+
 
 class CorruptSampleWarning(UserWarning):
     """A shard member or sample could not be read or decoded and was skipped."""
 
 
 class SkipCounter:
-    """Count of skipped samples, shared by the main process and its dataloader workers.
+    """Count of skipped samples by kind, shared by the main process and its dataloader workers.
 
-    A ``multiprocessing.Value`` created in the main process before the workers start; workers
-    increment it, the training loop reads :attr:`value` (e.g. to log ``data/skipped``).
+    Shared memory created in the main process before the workers start; workers add to it, the
+    training loop reads :attr:`value` (e.g. to log ``data/skipped``), a report :attr:`by_kind`
+    and :attr:`examples` (the first skip's message of each kind, cut to 240 bytes).
     """
 
     def __init__(self) -> None:
-        self._value = mp.get_context().Value("q", 0)
+        ctx = mp.get_context()
+        self._value = ctx.Value("q", 0)
+        self._kinds = ctx.Array("q", len(_KINDS), lock=False)  # under _value's lock
+        self._examples = ctx.Array("c", _EXAMPLE_BYTES * len(_KINDS), lock=False)
 
-    def add(self, n: int = 1) -> None:
+    def add(self, n: int = 1, kind: str = "malformed", example: str = "") -> None:
+        i = _KINDS.index(kind)
         with self._value.get_lock():
             self._value.value += n
+            if self._kinds[i] == 0 and example:
+                text = example.encode("utf-8", "replace")[: _EXAMPLE_BYTES - 1]
+                start = i * _EXAMPLE_BYTES
+                self._examples[start : start + len(text)] = text
+            self._kinds[i] += n
 
     @property
     def value(self) -> int:
         return int(self._value.value)
 
+    @property
+    def by_kind(self) -> dict[str, int]:
+        """Skips per kind of :data:`SKIP_KINDS` (all kinds, zeros included)."""
+        with self._value.get_lock():
+            return {kind: int(self._kinds[i]) for i, kind in enumerate(_KINDS)}
 
-def expand_shards(spec: str | Sequence[str]) -> list[str]:
+    @property
+    def examples(self) -> dict[str, str]:
+        """The first skip's message of each kind that has one."""
+        out = {}
+        with self._value.get_lock():
+            for i, kind in enumerate(_KINDS):
+                raw = self._examples[i * _EXAMPLE_BYTES : (i + 1) * _EXAMPLE_BYTES]
+                text = raw.split(b"\0", 1)[0].decode("utf-8", "replace")
+                if text:
+                    out[kind] = text
+        return out
+
+
+def expand_shards(spec: str | Sequence[str], check_manifest: bool = True) -> list[str]:
     """Shard spec -> sorted list of existing shard files.
 
     ``spec`` is a list of paths or a string of comma-separated parts; each part may use brace
     notation (``dir/train-{000000..000009}.tar``) and glob wildcards (``dir/train-*.tar``).
+    With ``check_manifest`` the shards are held against their folders' ``manifest.json``
+    (:func:`~lightning_canon.data.manifest.check_shards`; a folder without one warns).
 
     Raises:
         FileNotFoundError: naming the pattern, when it is empty or matches no existing file.
+        ManifestError: the shards disagree with their folder's manifest.
     """
     parts = [spec] if isinstance(spec, str) else list(spec)
     parts = [p.strip() for part in parts for p in str(part).split(",") if p.strip()]
@@ -111,7 +158,11 @@ def expand_shards(spec: str | Sequence[str]) -> list[str]:
             )
     if not found:
         raise FileNotFoundError(f"shard pattern {spec!r} matches no existing file")
-    return sorted(dict.fromkeys(found))
+    shards = sorted(dict.fromkeys(found))
+    if check_manifest:
+        for note in check_shards(shards):
+            warnings.warn(note, ManifestWarning, stacklevel=2)
+    return shards
 
 
 def partition_shards(
@@ -284,16 +335,15 @@ class GroupStream(IterableDataset):
 
     # -- reading -------------------------------------------------------------------------------
 
-    def _skip(self, what: str, exn: BaseException) -> None:
-        self.skip_counter.add(1)
-        warnings.warn(
-            f"skipped {what}: {type(exn).__name__}: {exn}", CorruptSampleWarning, stacklevel=2
-        )
+    def _skip(self, what: str, exn: BaseException, kind: str) -> None:
+        message = f"skipped {what}: {type(exn).__name__}: {exn}"
+        self.skip_counter.add(1, kind, message)
+        warnings.warn(message, CorruptSampleWarning, stacklevel=2)
 
     def _tar_handler(self, exn: BaseException) -> bool:
         if isinstance(exn, schema.UnsafeShardError):
             raise exn
-        self._skip("unreadable shard data", exn)
+        self._skip("unreadable shard data", exn, "unreadable")
         return True
 
     def _select_member(self, name: str) -> bool:
@@ -320,13 +370,14 @@ class GroupStream(IterableDataset):
                     )
                     sample = subset_views(sample, self.select_views(meta, rng))
                 group = schema.decode_sample(sample, with_ground_truth=self.with_ground_truth)
-                _check_finite(group)
                 example = self.transform(group, rng)
             except schema.UnsafeShardError:
                 raise
             except Exception as exn:  # corrupt or malformed sample: skip and count, never crash
                 consecutive += 1
-                self._skip(f"sample {sample.get('__key__')!r} of {sample.get('__url__')!r}", exn)
+                kind = "non_finite" if isinstance(exn, schema.NonFiniteValueError) else "malformed"
+                what = f"sample {sample.get('__key__')!r} of {sample.get('__url__')!r}"
+                self._skip(what, exn, kind)
                 if consecutive >= MAX_CONSECUTIVE_SKIPS:
                     raise RuntimeError(
                         f"{consecutive} consecutive samples failed to decode; last error: {exn!r}"
@@ -392,16 +443,6 @@ class GroupStream(IterableDataset):
             if batch is None:
                 return
             yield batch
-
-
-def _check_finite(group: schema.SequenceGroup) -> None:
-    """Raise ValueError naming the first camera or cloud array holding a NaN or an infinity.
-
-    A non-finite camera would make the whole step's loss NaN; skipping the group here is cheaper.
-    """
-    for name in ("K", "R_cam_seq", "t_cam_seq", "points"):
-        if not np.isfinite(getattr(group, name)).all():
-            raise ValueError(f"{name} holds non-finite values")
 
 
 def _take_while_below(samples: Iterator[dict], limit: float) -> Iterator[dict]:

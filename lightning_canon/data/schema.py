@@ -30,6 +30,13 @@ dataset's own) alignment. Readers that ablate PCA undo ``R_seq_src`` only.
 Member names are lower case, so readers that lower-case names (webdataset's default) agree.
 Only ``jpg``, ``png``, ``json`` and ``npy`` (``allow_pickle=False``) members are ever decoded;
 any member whose extension could hold a pickle is refused (:class:`UnsafeShardError`).
+
+:func:`decode_sample` checks every value it returns, so no reader sees a bad one: ``meta.json``
+fields have their types and ranges (``num_views`` equal to the views stored, ``image_size`` equal
+to the decoded images, a finite ``R_seq_src``, ``center_src`` and positive ``scale``), arrays have
+their shapes and a real dtype, and nothing decoded holds a NaN or an infinity (cameras, cloud,
+``meta.json``, ``gt.json``). A non-finite value raises :class:`NonFiniteValueError`, anything else
+malformed a ``ValueError`` / ``KeyError``; readers skip and count such samples.
 """
 
 from __future__ import annotations
@@ -79,6 +86,29 @@ class UnsafeShardError(ValueError):
     """A shard member has a type that could execute code when decoded (e.g. a pickle)."""
 
 
+class NonFiniteValueError(ValueError):
+    """A decoded member holds a NaN or an infinity."""
+
+
+def _finite_array(value: Any, name: str, shape: tuple[int, ...]) -> np.ndarray:
+    """``value`` as float64 of ``shape``, all finite; raises naming ``name``."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be numbers of shape {shape}") from None
+    if arr.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise NonFiniteValueError(f"{name} holds non-finite values")
+    return arr
+
+
+def _integer(value: Any, name: str, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
 @dataclass
 class SequenceMeta:
     """Per-group metadata stored as ``meta.json``.
@@ -112,10 +142,35 @@ class SequenceMeta:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> SequenceMeta:
+        """Decoded ``meta.json`` -> checked :class:`SequenceMeta` (see :meth:`validate`)."""
+        if not isinstance(d, dict):
+            raise ValueError(f"{META} must hold an object, got {type(d).__name__}")
         known = {f for f in cls.__dataclass_fields__}
         kwargs = {k: v for k, v in d.items() if k in known}
+        if not isinstance(kwargs.get("image_size"), (list, tuple)):
+            raise ValueError(f"meta.image_size must be [H, W], got {kwargs.get('image_size')!r}")
         kwargs["image_size"] = tuple(kwargs["image_size"])
-        return cls(**kwargs)
+        meta = cls(**kwargs)
+        meta.validate()
+        return meta
+
+    def validate(self) -> None:
+        """Raise ValueError (:class:`NonFiniteValueError` for a NaN or inf) on a bad field."""
+        V = _integer(self.num_views, "meta.num_views", 1)
+        if len(self.image_size) != 2:
+            raise ValueError(f"meta.image_size must be [H, W], got {list(self.image_size)}")
+        for n in self.image_size:
+            _integer(n, "meta.image_size", 1)
+        if not isinstance(self.frame_index, (list, tuple)) or len(self.frame_index) != V:
+            raise ValueError(f"meta.frame_index must be a list of {V} entries (num_views)")
+        for i in self.frame_index:
+            _integer(i, "meta.frame_index", 0)
+        _integer(self.num_frames, "meta.num_frames", 0)
+        _finite_array(self.R_seq_src, "meta.R_seq_src", (3, 3))
+        _finite_array(self.center_src, "meta.center_src", (3,))
+        scale = _finite_array(self.scale, "meta.scale", ())
+        if not scale > 0:
+            raise ValueError(f"meta.scale must be > 0, got {self.scale!r}")
 
 
 @dataclass
@@ -133,6 +188,13 @@ class GroundTruth:
     R_cam_obj: list[list[list[float]]]
     R_seq_obj: list[list[float]]
     symmetry: int
+
+    def validate(self, num_views: int) -> None:
+        """Raise ValueError (:class:`NonFiniteValueError` for a NaN or inf) on a bad field."""
+        _finite_array(self.R_cam_obj, "gt.R_cam_obj", (num_views, 3, 3))
+        _finite_array(self.R_seq_obj, "gt.R_seq_obj", (3, 3))
+        if isinstance(self.symmetry, bool) or self.symmetry not in (0, 1, 2, 4):
+            raise ValueError(f"gt.symmetry must be 0, 1, 2 or 4, got {self.symmetry!r}")
 
 
 @dataclass
@@ -178,6 +240,16 @@ class SequenceGroup:
             raise ValueError(
                 f"meta.frame_index must have {V} entries, got {len(self.meta.frame_index)}"
             )
+
+    def check_values(self) -> None:
+        """Raise :class:`NonFiniteValueError` naming the first camera or cloud array holding a NaN
+        or an infinity, ValueError for a non-positive focal length. Readers call it on every
+        decoded sample (a non-finite camera would make a whole step's loss or metric NaN)."""
+        for name in ("K", "R_cam_seq", "t_cam_seq", "points"):
+            if not np.isfinite(getattr(self, name)).all():
+                raise NonFiniteValueError(f"{name} holds non-finite values")
+        if not (self.K[:, 0, 0] > 0).all() or not (self.K[:, 1, 1] > 0).all():
+            raise ValueError("K must have positive focal lengths K[0, 0] and K[1, 1]")
 
 
 def _encode_image(arr: np.ndarray, fmt: str, quality: int = 95) -> bytes:
@@ -244,8 +316,19 @@ def decode_member(name: str, data: bytes) -> Any:
     return np.ascontiguousarray(img[..., ::-1]) if is_rgb else img
 
 
+def _decode_array(sample: dict[str, Any], name: str) -> np.ndarray:
+    arr = decode_member(name, sample[name])
+    if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "fiu":
+        raise ValueError(f"{name} must hold a real-valued array, got {getattr(arr, 'dtype', arr)}")
+    return arr.astype(np.float32)
+
+
 def decode_sample(sample: dict[str, Any], with_ground_truth: bool = False) -> SequenceGroup:
     """Webdataset sample of raw bytes -> validated :class:`SequenceGroup`.
+
+    Every decoded value is checked (module docstring) before the group is returned; the image
+    size and view count of ``meta.json`` are compared with the members before anything is
+    allocated from them.
 
     Args:
         sample: mapping member name -> bytes, plus ``__key__`` (other ``__*__`` keys ignored).
@@ -254,6 +337,7 @@ def decode_sample(sample: dict[str, Any], with_ground_truth: bool = False) -> Se
 
     Raises:
         UnsafeShardError: a member of an unsafe or unknown type is present.
+        NonFiniteValueError: a decoded member holds a NaN or an infinity.
         ValueError / KeyError: a member is missing or malformed.
     """
     names = [k for k in sample if not k.startswith("__")]
@@ -262,14 +346,21 @@ def decode_sample(sample: dict[str, Any], with_ground_truth: bool = False) -> Se
     meta = SequenceMeta.from_dict(decode_member(META, sample[META]))
     V = meta.num_views
     H, W = meta.image_size
+    stored = sum(1 for name in names if name.endswith(".rgb.jpg"))
+    if stored != V:
+        raise ValueError(f"meta.num_views is {V} but the sample stores {stored} views")
 
     def views(template: str) -> np.ndarray:
-        return np.stack(
-            [
-                decode_member(template.format(view=v), sample[template.format(view=v)])
-                for v in range(V)
-            ]
-        )
+        arrays = []
+        for v in range(V):
+            arr = decode_member(template.format(view=v), sample[template.format(view=v)])
+            if arr.shape[:2] != (H, W):
+                raise ValueError(
+                    f"{template.format(view=v)} is {arr.shape[1]}x{arr.shape[0]}, "
+                    f"meta.image_size says {W}x{H}"
+                )
+            arrays.append(arr)
+        return np.stack(arrays)
 
     valid_present = all(VALID.format(view=v) in sample for v in range(V))
     group = SequenceGroup(
@@ -278,14 +369,19 @@ def decode_sample(sample: dict[str, Any], with_ground_truth: bool = False) -> Se
         rgb=views(RGB),
         mask=views(MASK),
         valid=views(VALID) if valid_present else np.full((V, H, W), 255, np.uint8),
-        K=decode_member(INTRINSICS, sample[INTRINSICS]).astype(np.float32),
-        R_cam_seq=decode_member(ROTATION, sample[ROTATION]).astype(np.float32),
-        t_cam_seq=decode_member(TRANSLATION, sample[TRANSLATION]).astype(np.float32),
-        points=decode_member(POINTS, sample[POINTS]).astype(np.float32),
+        K=_decode_array(sample, INTRINSICS),
+        R_cam_seq=_decode_array(sample, ROTATION),
+        t_cam_seq=_decode_array(sample, TRANSLATION),
+        points=_decode_array(sample, POINTS),
     )
+    group.validate()
+    group.check_values()
     if with_ground_truth:
         if GROUND_TRUTH not in sample:
             raise KeyError(f"sample {group.key!r} has no {GROUND_TRUTH} member")
-        group.ground_truth = GroundTruth(**decode_member(GROUND_TRUTH, sample[GROUND_TRUTH]))
-    group.validate()
+        truth = decode_member(GROUND_TRUTH, sample[GROUND_TRUTH])
+        if not isinstance(truth, dict):
+            raise ValueError(f"{GROUND_TRUTH} must hold an object, got {type(truth).__name__}")
+        group.ground_truth = GroundTruth(**truth)
+        group.ground_truth.validate(V)
     return group
