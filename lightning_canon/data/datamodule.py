@@ -32,6 +32,7 @@ from lightning_canon.data.augment import (
     sample_crop_params,
 )
 from lightning_canon.data.crops import crop_group, deterministic_params, stratified_view_indices
+from lightning_canon.data.manifest import ManifestError, check_shards
 from lightning_canon.data.pipeline import Example, GroupStream, SkipCounter, expand_shards
 
 __all__ = [
@@ -250,6 +251,11 @@ class SequenceGroupDataModule(L.LightningDataModule):
         """Samples skipped as corrupt so far, summed over all workers of all loaders (this rank)."""
         return self._skip_counter.value
 
+    @property
+    def skip_counter(self) -> SkipCounter:
+        """The shared count behind :attr:`skipped`, with its split by kind."""
+        return self._skip_counter
+
     def state_dict(self) -> dict[str, Any]:
         return {"global_step": self.global_step}
 
@@ -262,7 +268,8 @@ class SequenceGroupDataModule(L.LightningDataModule):
         """Generate the synthetic dataset when configured and missing or incomplete.
 
         Incomplete means: the training shards are missing, or the generator's ``manifest.json``
-        (written last) is, as after a generation that was interrupted. A manifest written with
+        (written last) is, as after a generation that was interrupted, or it disagrees with the
+        shards (:func:`~lightning_canon.data.manifest.check_shards`). A manifest written with
         other generator arguments (an older config) also regenerates, so that a run never
         trains on a world its config does not describe.
         """
@@ -272,8 +279,8 @@ class SequenceGroupDataModule(L.LightningDataModule):
         manifest = Path(out_dir) / "manifest.json" if out_dir is not None else None
         complete = manifest is not None and manifest.is_file()
         try:
-            expand_shards(self.train_shards)
-        except FileNotFoundError:
+            check_shards(expand_shards(self.train_shards, check_manifest=False))
+        except (FileNotFoundError, ManifestError):
             complete = False
         if complete and not _same_generation(self.synthetic, manifest):
             rank_zero_warn(f"{out_dir} was generated with other arguments: regenerating it")
