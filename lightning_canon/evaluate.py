@@ -56,6 +56,7 @@ import json
 import math
 import sys
 import tarfile
+import warnings
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -129,9 +130,44 @@ def resolve_shards(spec: str, role: str = "data", split: str | None = None) -> l
             raise InputError(f"{flag} {spec}: the folder holds no .tar shards")
         return found
     try:
-        return expand_shards(spec)
+        return expand_shards(spec, check_manifest=False)  # evaluate() checks and reports
     except FileNotFoundError as exn:
         raise InputError(f"{flag}: {exn}") from None
+
+
+def _check_manifests(shards: Sequence[str], flag: str) -> list[str]:
+    """Notes on shards read unchecked (no manifest); InputError when a manifest disagrees."""
+    from lightning_canon.data.manifest import ManifestError, check_shards
+
+    try:
+        return [f"{flag}: {note}" for note in check_shards(shards)]
+    except ManifestError as exn:
+        raise InputError(f"{flag}: {exn}") from None
+
+
+def _skip_report(collected: dict[str, Any]) -> dict[str, Any]:
+    """``{"total", "by_kind", "examples"}``: the skips of one :func:`collect_predictions` run."""
+    return {
+        "total": int(collected["skipped"]),
+        "by_kind": dict(collected["skipped_by_kind"]),
+        "examples": dict(collected["skip_examples"]),
+    }
+
+
+def _kinds(by_kind: dict[str, int]) -> str:
+    return ", ".join(f"{kind} {n}" for kind, n in by_kind.items() if n) or "none"
+
+
+def _skip_lines(name: str, skipped: dict[str, Any]) -> list[str]:
+    """One warning line per kind of skip in one set."""
+    from lightning_canon.data.pipeline import SKIP_KINDS
+
+    return [
+        f"{name}: {n} sample(s) skipped for {SKIP_KINDS[kind]}; first: "
+        f"{skipped['examples'].get(kind, '?')}"
+        for kind, n in skipped["by_kind"].items()
+        if n
+    ]
 
 
 def _count_views(shards: Sequence[str], limit: int | None) -> int | None:
@@ -155,6 +191,18 @@ def _count_views(shards: Sequence[str], limit: int | None) -> int | None:
 
 
 # ------------------------------------------------------------------------------- predictions
+def _quiet_batches(dm: Any, shards: Sequence[str]) -> Iterator[dict[str, Any]]:
+    """Evaluation batches of ``shards`` without a warning per skipped sample (the caller reports
+    one line per kind of skip) nor for missing manifests (the caller checked them)."""
+    from lightning_canon.data.manifest import ManifestWarning
+    from lightning_canon.data.pipeline import CorruptSampleWarning
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=CorruptSampleWarning)
+        warnings.filterwarnings("ignore", category=ManifestWarning)
+        yield from dm.eval_dataloader(",".join(shards), with_ground_truth=True, views="all")
+
+
 def collect_predictions(
     checkpoint: LoadedCheckpoint,
     shards: Sequence[str],
@@ -181,7 +229,10 @@ def collect_predictions(
         dict: ``R_pred`` (N, 3, 3) float64 ``R_cam_cube``, ``R_gt`` (N, 3, 3) float64
         ``R_cam_obj``, ``ok`` (N,) bool, ``symmetry`` (N,) int64, ``num_inliers`` (N,),
         ``inlier_ratio`` (N,), ``entropy`` (N,), ``category``/``sequence_id`` (N lists),
-        ``view`` (N,) index within its group, ``skipped`` (samples skipped as unreadable).
+        ``view`` (N,) index within its group, ``skipped`` (samples skipped as unreadable or
+        invalid), ``skipped_by_kind`` (kind -> count, kinds of
+        :data:`~lightning_canon.data.pipeline.SKIP_KINDS`) and ``skip_examples`` (kind -> the
+        first skip's message). No warning is shown per skipped sample: the caller reports them.
 
     Raises:
         InputError: no view with ground truth could be read.
@@ -201,7 +252,7 @@ def collect_predictions(
         num_workers=num_workers,
         max_eval_groups=limit,
     )
-    loader = dm.eval_dataloader(",".join(shards), with_ground_truth=True, views="all")
+    loader = _quiet_batches(dm, shards)
     rows: dict[str, list] = {
         k: []
         for k in (
@@ -249,16 +300,20 @@ def collect_predictions(
             bar.update(B * V)
     finally:
         bar.close()
+        loader.close()
     if not categories:
         raise InputError(
             f"no evaluation sample with ground truth could be read from {len(shards)} shard(s) "
-            f"({dm.skipped} skipped as unreadable); evaluation shards must hold gt.json members "
+            f"({dm.skipped} skipped: {_kinds(dm.skip_counter.by_kind)}); "
+            "evaluation shards must hold gt.json members "
             f"(first shard: {shards[0]})"
         )
     out: dict[str, Any] = {k: torch.cat(v) for k, v in rows.items()}
     out["category"] = categories
     out["sequence_id"] = sequences
     out["skipped"] = int(dm.skipped)
+    out["skipped_by_kind"] = dm.skip_counter.by_kind
+    out["skip_examples"] = dm.skip_counter.examples
     return out
 
 
@@ -634,6 +689,9 @@ def evaluate(
         raise InputError(f"--mask-threshold must be in [0, 1), got {mask_threshold}")
     data_shards = resolve_shards(data, "data", split)
     mapping_shards = resolve_shards(mapping_from, "mapping") if mapping_from else None
+    notices = _check_manifests(data_shards, "--data")  # printed once the sets are read
+    if mapping_shards is not None:
+        notices += _check_manifests(mapping_shards, "--mapping-from")
     if out is not None and Path(out).exists() and not Path(out).is_dir():
         raise InputError(f"--out {out} exists and is not a folder")
     checkpoint = (
@@ -665,6 +723,7 @@ def evaluate(
             )
             mappings, global_B, mapping_info = _fit_mappings(mp, inlier_deg)
             mapping_info["shards"] = mapping_shards
+            mapping_info["skipped_samples"] = int(mp["skipped"])
             if not mapping_info["status"].startswith("fitted"):
                 warn.append(mapping_info["status"])
         else:
@@ -676,6 +735,15 @@ def evaluate(
         )
     if mapping_shards is None:
         print(NO_MAPPING_WARNING, file=sys.stderr)
+    skipped = {
+        "evaluation": _skip_report(ev),
+        "mapping": _skip_report(mp) if mapping_shards is not None else None,
+    }
+    for name, label in (("mapping", "mapping set"), ("evaluation", "evaluation set")):
+        notices += _skip_lines(label, skipped[name]) if skipped[name] else []
+    for line in notices:  # unchecked shards, and one line per kind of skip and set
+        print(f"WARNING: {line}", file=sys.stderr)
+    warn += notices
     cats = ev["category"]
     ok = ev["ok"]
     eye = torch.eye(3, dtype=torch.float64)
@@ -736,6 +804,7 @@ def evaluate(
         "num_images": len(cats),
         "pnp_failure_rate": float(1.0 - ok.double().mean()),
         "skipped_samples": int(ev["skipped"]),
+        "skipped": skipped,
         "thresholds_deg": list(THRESHOLDS),
         "oracle_note": ORACLE_NOTE,
         "oracle_choice": oracle_choice,
@@ -832,6 +901,13 @@ def _print_summary(report: dict[str, Any]) -> None:
         f"{report['benchmark']}: {report['num_images']} images, PnP failure rate "
         f"{report['pnp_failure_rate']:.3f}"
     )
+    parts = []
+    for name, label in (("evaluation", "evaluation set"), ("mapping", "mapping set")):
+        rec = report["skipped"][name]
+        if rec is not None:
+            kinds = f" ({_kinds(rec['by_kind'])})" if rec["total"] else ""
+            parts.append(f"{label} {rec['total']}{kinds}")
+    print(f"  skipped samples: {'; '.join(parts)}")
     for p in PROTOCOLS:
         if p not in report["results"]:
             continue

@@ -126,6 +126,8 @@ def _planted(n_per_category: int, B: dict, seed: int) -> dict:
         "category": cats,
         "sequence_id": [f"s{i}" for i in range(n)],
         "skipped": 0,
+        "skipped_by_kind": {"non_finite": 0, "malformed": 0, "unreadable": 0},
+        "skip_examples": {},
     }
 
 
