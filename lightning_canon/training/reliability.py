@@ -42,7 +42,9 @@ class DataHealthMonitor(Callback):
     :class:`lightning_canon.data.pipeline.SkipCounter`); does nothing for a datamodule without
     it. Every ``every_n_steps`` optimiser steps the per-rank counts are summed over ranks (one
     scalar all-reduce, at the same steps on every rank) and logged; a warning names the new
-    skips. The total is stored in checkpoints, so the count goes on across a resume.
+    skips. The count includes the validation loaders' skips, which are also summed and warned
+    about at the end of each validation. The total is stored in checkpoints, so the count goes
+    on across a resume.
 
     Args:
         every_n_steps: log period in optimiser steps (default: the trainer's
@@ -63,6 +65,19 @@ class DataHealthMonitor(Callback):
         count = getattr(getattr(trainer, "datamodule", None), "skipped", None)
         return None if count is None else int(count)
 
+    def _total(self, trainer: Trainer, pl_module: LightningModule, count: int, when: str) -> int:
+        # The offset is already a sum over ranks: add it once, on rank zero.
+        local = count + (self._offset if trainer.global_rank == 0 else 0)
+        value = torch.tensor(float(local), device=pl_module.device)
+        total = int(trainer.strategy.reduce(value, reduce_op="sum").item())
+        if self.warn and total > self.last_total:
+            rank_zero_warn(
+                f"data: {total - self.last_total} corrupt sample(s) skipped {when} "
+                f"({total} in all); see the CorruptSampleWarning lines"
+            )
+        self.last_total = total
+        return total
+
     def on_train_batch_end(
         self,
         trainer: Trainer,
@@ -75,17 +90,14 @@ class DataHealthMonitor(Callback):
         period = self.every_n_steps or max(1, int(trainer.log_every_n_steps))
         if count is None or trainer.global_step % period != 0:
             return
-        # The offset is already a sum over ranks: add it once, on rank zero.
-        local = count + (self._offset if trainer.global_rank == 0 else 0)
-        value = torch.tensor(float(local), device=pl_module.device)
-        total = int(trainer.strategy.reduce(value, reduce_op="sum").item())
-        if self.warn and total > self.last_total:
-            rank_zero_warn(
-                f"data: {total - self.last_total} corrupt sample(s) skipped before step "
-                f"{trainer.global_step} ({total} in all); see the CorruptSampleWarning lines"
-            )
-        self.last_total = total
+        total = self._total(trainer, pl_module, count, f"before step {trainer.global_step}")
         pl_module.log("data/skipped", float(total), on_step=True, on_epoch=False)
+
+    def on_validation_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        count = self._rank_count(trainer)
+        if count is not None:
+            when = f"by the validation at step {trainer.global_step}"
+            self._total(trainer, pl_module, count, when)
 
     def state_dict(self) -> dict[str, Any]:
         return {"skipped": self.last_total}
