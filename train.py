@@ -1,9 +1,12 @@
 """Train, validate, test or predict with lightning_canon: ``python train.py --help``.
 
-See :mod:`lightning_canon.training.cli` for usage; the configs live in ``configs/``.
+See :mod:`lightning_canon.training.cli` for usage; the configs live in ``configs/``. A dataset
+folder that disagrees with its ``manifest.json`` (or that a killed writer left) stops the run
+with one line on stderr and exit code 2.
 """
 
 import os
+import sys
 
 if __name__ == "__main__":
     # OpenMP threads that spin while waiting stall when the cores are shared with dataloader
@@ -11,6 +14,11 @@ if __name__ == "__main__":
     # Must be set before torch loads its OpenMP runtime; an explicit setting wins.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
+    from lightning_canon.data.manifest import ManifestError
     from lightning_canon.training.cli import main
 
-    main()
+    try:
+        main()
+    except ManifestError as exn:
+        print(f"error: {exn}", file=sys.stderr)
+        sys.exit(2)

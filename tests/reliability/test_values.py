@@ -128,6 +128,7 @@ def test_nan_in_evaluation_ground_truth_is_skipped_and_counted(world, data, tmp_
     assert len(lines) == 1 and lines[0].startswith("WARNING: evaluation set: 1 sample(s)")
     assert "skipped samples: evaluation set 1 (non_finite 1); mapping set 0" in out
     assert any("evaluation set: 1 sample(s)" in w for w in report["warnings"])
+    assert "manifest" not in err  # data_prep's folder agrees with its manifest
 
 
 def test_nan_in_mapping_ground_truth_is_skipped_and_the_mapping_stays_finite(
@@ -502,3 +503,21 @@ def test_manifest_layouts_of_every_converter(tmp_path):
     (tmp_path / "train-000002.tar.partial").write_bytes(b"")
     with pytest.raises(ManifestError, match="interrupted"):
         check_shards(paths)
+
+
+@pytest.mark.slow
+def test_train_py_stops_on_a_killed_writers_folder_with_one_line_and_exit_2(tmp_path):
+    write_shards(tmp_path / "d", "train", shards=2, groups_per_shard=2, V=4, size=48, P=60)
+    (tmp_path / "d" / "train-000002.tar.partial").write_bytes(b"")
+    cmd = [sys.executable, "train.py", "fit", "--config", "configs/demo.yaml"]
+    cmd += ["--trainer.logger=false", "--trainer.callbacks=null", "--trainer.max_steps=1"]
+    cmd += [f"--trainer.default_root_dir={tmp_path / 'run'}"]
+    cmd += [f"--data.init_args.train_shards={tmp_path / 'd'}/train-*.tar"]
+    for name in ("val_shards", "mapping_shards", "heldout_shards", "synthetic"):
+        cmd += [f"--data.init_args.{name}=null"]
+    env = dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1")
+    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: ") and "interrupted" in last
