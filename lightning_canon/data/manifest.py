@@ -15,8 +15,9 @@ folder:
   (:class:`ManifestError`): a shard read but not listed, a listed shard missing or of another
   size, or an unlisted shard on disk next to listed ones of the same name prefix (a folder
   mixing runs);
-* a folder without a manifest but with a writer's unfinished ``*.partial`` file is an error: a
-  writer was killed there;
+* a writer's unfinished ``*.partial`` file is an error: without a manifest in the folder, any
+  one; with a manifest, one of the same name prefix as the shards read (a converter that keeps
+  its old manifest while it writes, ``data_prep.benchmarks``, was killed or is running);
 * a folder without a manifest otherwise (shards written by hand or another tool), or with a
   manifest in no known layout, gives a note: the shards are read unchecked.
 """
@@ -101,6 +102,14 @@ def _check_folder(folder: Path, selected: list[str]) -> str | None:
             )
     prefixes = {_prefix(n) for n in selected} - {None}
     on_disk = {p.name for p in folder.iterdir() if _prefix(p.name) in prefixes}
+    writing = sorted(
+        p.name for p in folder.glob(f"*{_PARTIAL}") if _prefix(p.name[: -len(_PARTIAL)]) in prefixes
+    )
+    if writing:
+        raise ManifestError(
+            f"{folder / writing[0]} is an unfinished shard: a writer is running or was "
+            f"interrupted in {folder}, so its shards may not be those {path} lists"
+        )
     for name in sorted(n for n in names if _prefix(n) in prefixes):
         if name not in on_disk:
             raise ManifestError(f"{path} lists {name}, which is missing from {folder}")

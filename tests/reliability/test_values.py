@@ -489,6 +489,14 @@ def test_manifest_layouts_of_every_converter(tmp_path):
         f.write(b"\0" * 512)
     with pytest.raises(ManifestError, match="records"):
         check_shards(paths)
+    # a converter that keeps its old manifest while writing (benchmarks) was killed or runs
+    (tmp_path / "manifest.json").write_text(json.dumps(layouts["benchmarks"]))
+    (tmp_path / "train-000001.tar.partial").write_bytes(b"")
+    with pytest.raises(ManifestError, match="train-000001.tar.partial is an unfinished shard"):
+        check_shards(paths[:1])
+    (tmp_path / "train-000001.tar.partial").rename(tmp_path / "val-000000.tar.partial")
+    assert check_shards(paths) == []  # another split's writer: not these shards
+    (tmp_path / "val-000000.tar.partial").unlink()
     # an unfinished uco3d conversion has removed its subset from the manifest
     (tmp_path / "manifest.json").write_text(json.dumps({"splits": {}}))
     with pytest.raises(ManifestError, match="not listed"):
