@@ -28,6 +28,16 @@ Symmetric categories (object-side symmetry, see :mod:`lightning_canon.eval.metri
   solved by ``b = normalize(sum_i u_i)``; ``B`` is returned as the smallest rotation taking
   ``e_y`` to ``b`` (any ``B @ R_y(theta)`` is equally good).
 
+The class belongs to each sample, not to the category: a mug is symmetric about up only when
+its handle is hidden. A category whose samples mix classes sums each sample's own term of the
+same chordal cost, ``||R_pred_i B - R_gt_i S_k(i)||_F^2`` for s_i in {1, 2, 4} (``S_k = I``
+for s_i = 1) and ``||B e_y - u_i||^2`` for s_i = 0, which is
+``const - 2 trace(B^T M)`` with ``M = sum_{s_i > 0} A_i S_k(i) + sum_{s_i = 0} u_i e_y^T``:
+``B = proj_SO3(M)``, alternating with the choice of ``S_k(i)`` as above. Every sample weighs
+on the up axis ``B e_y`` (the second column of ``A_i S_k`` is ``u_i`` too); only those with
+s_i > 0 fix the rotation about it. A category with one class throughout is fitted exactly as
+that class alone.
+
 :func:`oracle_cube_mapping` is the research code's protocol: per category, on the TEST set,
 pick the best of the 24 cube rotations. It is tuned on the data it is scored on, so its
 numbers are an ORACLE and must be reported separately from the train-split mapping.
@@ -172,7 +182,7 @@ def _candidate_costs(A_sym: Tensor, cand: Tensor, trim: float, chunk: int = 16) 
 def convention_mapping(
     R_pred: Tensor,
     R_gt: Tensor,
-    symmetry: int = 1,
+    symmetry: int | Tensor = 1,
     robust: bool = True,
     inlier_deg: float = 30.0,
     iterations: int = 10,
@@ -185,15 +195,20 @@ def convention_mapping(
     Without ``robust``: ``B = proj_SO3(sum_i R_pred_i^T R_gt_i)`` for s = 1, ``b =
     normalize(sum_i u_i)`` for s = 0, and for s in {2, 4} the alternation over all samples,
     started from the candidate ``A_i`` with the least total symmetric error (a plain
-    chordal mean would average incompatible symmetric copies). With ``robust``: the initial
-    B is the candidate ``A_i`` (or up axis ``u_i``) among up to ``max_candidates``
-    samples with the least truncated cost ``sum_i min(err_i, inlier_deg)`` (most inliers,
-    then tightest); each refit averages over the current inliers only, until B stops moving.
+    chordal mean would average incompatible symmetric copies); samples of mixed classes use
+    the same alternation on ``M`` (module docstring). With ``robust``: the initial B is the
+    candidate ``A_i`` (or up axis ``u_i``) among up to ``max_candidates`` samples (of class
+    1, 2 or 4 where classes are mixed) with the least truncated cost
+    ``sum_i min(err_i, inlier_deg)``, ``err_i`` each sample's symmetric error under its own
+    class (most inliers, then tightest); each refit averages over the current inliers only,
+    until B stops moving.
 
     Args:
         R_pred: (N, 3, 3) predicted ``R_cam_learned``.
         R_gt: (N, 3, 3) ground-truth ``R_cam_dataset``.
-        symmetry: The category's symmetry class, one of 0, 1, 2, 4.
+        symmetry: Symmetry class, one of 0, 1, 2, 4: an int for all samples, or an (N,)
+            integer tensor with each sample's own class (mixed classes are fitted jointly, see
+            the module docstring).
         robust: Trim outliers (RANSAC initialisation + inlier refits).
         inlier_deg: Inlier threshold on the symmetric error, in degrees.
         iterations: Maximum number of refits.
@@ -205,13 +220,17 @@ def convention_mapping(
         (3, 3) B in the dtype of ``R_pred``; apply with :func:`apply_mapping`.
     """
     _check_pairs(R_pred, R_gt)
-    if symmetry not in (0, 1, 2, 4):
-        raise ValueError(f"symmetry must be one of 0, 1, 2, 4, got {symmetry!r}")
+    classes = _sample_classes(symmetry, R_pred.shape[0])
     dtype = R_pred.dtype
     R_pred64, R_gt64 = R_pred.double(), R_gt.double()
     A = R_pred64.transpose(-1, -2) @ R_gt64  # (N, 3, 3): per-sample B estimates
     gen = torch.Generator().manual_seed(seed)
     trim = inlier_deg if robust else 360.0  # 360 deg: every sample is an inlier
+
+    if isinstance(classes, Tensor):
+        fit = _fit_mixed(A, classes, trim, iterations, max_candidates, max_score_samples, gen)
+        return fit.to(dtype)
+    symmetry = classes
 
     if symmetry == 0:
         if not robust:
@@ -246,6 +265,90 @@ def convention_mapping(
         if moved < 1e-9:
             break
     return B.to(dtype)
+
+
+def _sample_classes(symmetry: int | Tensor, n: int) -> int | Tensor:
+    """The one class of all n samples as an int, or their (n,) classes where they differ."""
+    if isinstance(symmetry, Tensor):
+        if symmetry.is_floating_point() or symmetry.dtype == torch.bool:
+            raise ValueError(f"symmetry must hold integers in (0, 1, 2, 4), got {symmetry.dtype}")
+        if tuple(symmetry.shape) not in ((), (n,)):
+            raise ValueError(
+                f"symmetry must be an int or have shape ({n},), got {tuple(symmetry.shape)}"
+            )
+        classes = symmetry.long().cpu().reshape(-1).expand(n)
+        bad = sorted(set(classes.tolist()) - {0, 1, 2, 4})
+        if bad:
+            raise ValueError(f"symmetry must hold values in (0, 1, 2, 4), got {bad}")
+        if bool((classes == classes[0]).all()):
+            return int(classes[0])
+        return classes
+    if isinstance(symmetry, bool) or symmetry not in (0, 1, 2, 4):
+        raise ValueError(f"symmetry must be one of 0, 1, 2, 4, got {symmetry!r}")
+    return int(symmetry)
+
+
+def _fit_mixed(
+    A: Tensor,
+    classes: Tensor,
+    trim: float,
+    iterations: int,
+    max_candidates: int,
+    max_score_samples: int,
+    gen: torch.Generator,
+) -> Tensor:
+    """B for samples of different classes, ``B = proj_SO3(M)`` (see the module docstring).
+
+    Samples of class 0 are scored and averaged on their up axis ``u_i`` only; the one-sample
+    hypotheses come from the samples of class 1, 2 or 4, which are never absent here (two
+    distinct classes, at most one of them 0).
+    """
+    n, device = A.shape[0], A.device
+    classes = classes.to(device)
+    full = classes != 0  # (N,): the class fixes the rotation about up
+    order = torch.where(full, classes, torch.ones_like(classes)).double()  # s_i, 1 for class 0
+    steps = torch.arange(4, dtype=torch.float64, device=device)
+    k = torch.remainder(steps[None], order[:, None])  # (N, 4)
+    # (N, 4, 3, 3): A_i R_y(2 pi (k mod s_i) / s_i), the symmetric copies, repeated up to 4
+    A_sym = A[:, None] @ rotation_y(k * (2 * math.pi) / order[:, None])
+    u = A[:, :, 1]  # (N, 3)
+    e_y = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64, device=device)
+
+    def errors(B: Tensor, rows: Tensor) -> tuple[Tensor, Tensor]:
+        """Symmetric error of B (..., 3, 3) on each sample of rows, and the chosen copy k.
+
+        Returns (..., R) errors and copies (k is 0 for class 0, whose error is on up only).
+        """
+        best_err, best_k = geodesic_deg(A_sym[rows], B[..., None, None, :, :]).min(dim=-1)
+        up_err = _vector_angle_deg(*torch.broadcast_tensors(u[rows], B[..., None, :, 1]))
+        return torch.where(full[rows], best_err, up_err), best_k
+
+    full_idx = torch.nonzero(full).reshape(-1).cpu()
+    picked = full_idx[_candidate_indices(full_idx.numel(), max_candidates, gen)]
+    cand = A[picked.to(device)]  # (C, 3, 3): one-sample hypotheses
+    scored = _candidate_indices(n, max_score_samples, gen).to(device)
+    costs = torch.cat(
+        [
+            errors(cand[i : i + 16], scored)[0].clamp_max(trim).sum(dim=-1)
+            for i in range(0, cand.shape[0], 16)
+        ]
+    )  # (C,): truncated cost, 16 candidates at a time
+    B = cand[int(costs.argmin())]
+
+    rows = torch.arange(n, device=device)
+    for _ in range(iterations):
+        err, best_k = errors(B, rows)
+        inl = err < trim
+        if not bool((inl & full).any()):
+            break
+        chosen = A_sym[rows, best_k]  # (N, 3, 3)
+        M = chosen[inl & full].sum(dim=0) + torch.outer(u[inl & ~full].sum(dim=0), e_y)
+        B_new = project_to_so3(M)
+        moved = float(geodesic_deg(B_new, B))
+        B = B_new
+        if moved < 1e-9:
+            break
+    return B
 
 
 class OracleMapping(NamedTuple):
@@ -308,34 +411,49 @@ def fit_category_mappings(
     R_pred: Tensor,
     R_gt: Tensor,
     categories: Sequence[str],
-    symmetry_of: Callable[[str], int] | Mapping[str, int],
+    symmetry: Tensor | Callable[[str], int] | Mapping[str, int],
+    ok: Tensor | None = None,
     **kwargs,
 ) -> dict[str, Tensor]:
-    """One :func:`convention_mapping` per category.
+    """One :func:`convention_mapping` per category, each sample with its own symmetry class.
 
     Args:
         R_pred: (N, 3, 3) predicted ``R_cam_learned`` (the dataset's training split).
         R_gt: (N, 3, 3) ground truth.
         categories: N category names.
-        symmetry_of: Category name -> symmetry class (e.g.
-            :func:`lightning_canon.eval.symmetry.symmetry_of` or its table).
+        symmetry: (N,) integer tensor, each sample's symmetry class (a category may mix
+            classes, e.g. a mug whose handle is visible in some images only); or category
+            name -> class (e.g. :func:`lightning_canon.eval.symmetry.symmetry_of` or its
+            table) when the class is the category's.
+        ok: (N,) bool, the samples to fit on (e.g. those with a pose); None uses all. A
+            category without any such sample gets no mapping.
         **kwargs: Passed to :func:`convention_mapping`.
 
     Returns:
-        Category name -> (3, 3) B.
+        Category name -> (3, 3) B, for the categories with at least one sample in ``ok``.
     """
     _check_pairs(R_pred, R_gt)
-    if len(categories) != R_pred.shape[0]:
-        raise ValueError(
-            f"categories must have N = {R_pred.shape[0]} entries, got {len(categories)}"
-        )
-    lookup = symmetry_of.__getitem__ if isinstance(symmetry_of, Mapping) else symmetry_of
+    n = R_pred.shape[0]
+    if len(categories) != n:
+        raise ValueError(f"categories must have N = {n} entries, got {len(categories)}")
+    if isinstance(symmetry, Tensor):
+        if tuple(symmetry.shape) != (n,):
+            raise ValueError(f"symmetry must have shape ({n},), got {tuple(symmetry.shape)}")
+        classes = symmetry.long().cpu()
+    else:
+        lookup = symmetry.__getitem__ if isinstance(symmetry, Mapping) else symmetry
+        table = {name: int(lookup(name)) for name in set(categories)}
+        classes = torch.tensor([table[c] for c in categories], dtype=torch.long)
+    use = torch.ones(n, dtype=torch.bool) if ok is None else torch.as_tensor(ok).bool().cpu()
+    if tuple(use.shape) != (n,):
+        raise ValueError(f"ok must have shape ({n},), got {tuple(use.shape)}")
     mappings = {}
     for name in sorted(set(categories)):
-        mask = torch.tensor([c == name for c in categories], dtype=torch.bool)
-        mappings[name] = convention_mapping(
-            R_pred[mask], R_gt[mask], symmetry=int(lookup(name)), **kwargs
-        )
+        mask = torch.tensor([c == name for c in categories], dtype=torch.bool) & use
+        if bool(mask.any()):
+            mappings[name] = convention_mapping(
+                R_pred[mask], R_gt[mask], symmetry=classes[mask], **kwargs
+            )
     return mappings
 
 
