@@ -17,11 +17,11 @@ The learned frame differs from a dataset's object frame by a fixed rotation per 
 ``R_y(2 pi k / s)`` on the object side, class 0 compares up axes only):
 
 - ``mapped``: ``B_c`` fitted on ``--mapping-from`` (training sequences WITH ground truth;
-  chordal mean, symmetry-aware, robust, :func:`~lightning_canon.eval.fit_category_mappings`)
-  and applied to the test predictions. A test category absent from the mapping set (e.g. the
-  synthetic world's held-out categories) uses the mapping pooled over the mapping set's
-  asymmetric categories (``mapping_source = global``): the frame is meant to be shared by all
-  categories. This is the headline number.
+  chordal mean, symmetry-aware with each image's own class, robust,
+  :func:`~lightning_canon.eval.fit_category_mappings`) and applied to the test predictions. A
+  test category absent from the mapping set (e.g. the synthetic world's held-out categories)
+  uses the mapping pooled over the mapping set's asymmetric (class 1) images
+  (``mapping_source = global``): the frame is meant to be shared by all categories. This is the headline number.
 - ``unmapped``: the raw predictions, ``B = I``.
 - ``oracle``: per category, the best of the 24 cube rotations chosen ON THE TEST SET (the
   research code's protocol). It is tuned on the data it scores, so it is an upper bound, always
@@ -347,6 +347,7 @@ def collect_predictions(
 
 # ----------------------------------------------------------------------------------- metrics
 def _fit_mappings(mp: dict[str, Any], inlier_deg: float) -> tuple[dict, Any, dict[str, Any]]:
+    from collections import Counter
 
     from lightning_canon.eval import convention_mapping, fit_category_mappings
 
@@ -363,24 +364,29 @@ def _fit_mappings(mp: dict[str, Any], inlier_deg: float) -> tuple[dict, Any, dic
     if not cats:
         info["status"] = "failed: PnP failed on every mapping image; identity used"
         return {}, None, info
-    table = {c: int(s) for c, s in zip(mp["category"], mp["symmetry"].tolist(), strict=True)}
+    sym = mp["symmetry"].long()
+    mappings = fit_category_mappings(
+        mp["R_pred"], mp["R_gt"], mp["category"], sym, ok=ok, inlier_deg=inlier_deg
+    )
     R_pred, R_gt = mp["R_pred"][ok], mp["R_gt"][ok]
-    mappings = fit_category_mappings(R_pred, R_gt, cats, table, inlier_deg=inlier_deg)
-    sym_ok = mp["symmetry"][ok]
+    sym_ok = sym[ok]
     asym = sym_ok == 1
     global_B = None
     if bool(asym.any()):
         global_B = convention_mapping(R_pred[asym], R_gt[asym], 1, inlier_deg=inlier_deg)
         info["global_B"] = global_B.tolist()
-    for name, B in mappings.items():
+    for name in sorted(set(mp["category"])):
+        pairs = zip(mp["category"], sym.tolist(), strict=True)
+        counts = Counter(s for c, s in pairs if c == name)
+        B = mappings.get(name)
         info["categories"][name] = {
-            "B": B.tolist(),
-            "symmetry_class": table[name],
-            "num_images": sum(1 for c in mp["category"] if c == name),
+            "B": None if B is None else B.tolist(),
+            # the most frequent class; symmetry_counts has each sample's class
+            "symmetry_class": counts.most_common(1)[0][0],
+            "symmetry_counts": {str(s): counts[s] for s in sorted(counts)},
+            "num_images": sum(counts.values()),
             "num_ok": sum(1 for c in cats if c == name),
         }
-    for name in sorted(set(mp["category"]) - set(mappings)):
-        info["categories"][name] = {"B": None, "symmetry_class": table[name], "num_ok": 0}
     return mappings, global_B, info
 
 

@@ -187,7 +187,10 @@ class PnPValidation(Callback):
       object frames.
 
     The pose metrics need an evaluation loader, ``val/frame_agree30`` an evaluation or mapping
-    loader of labelled multi-view groups; each set is optional.
+    loader of labelled multi-view groups; each set is optional. The mapping fit is
+    :func:`lightning_canon.eval.mapping.fit_category_mappings` with each view's own symmetry
+    class, as in ``python -m lightning_canon.evaluate``; ``last_mappings`` keeps the latest
+    fitted ``B_c`` (category name -> (3, 3)).
 
     Args:
         mapping_dataloader_idx: index of the mapping loader among the validation loaders.
@@ -223,6 +226,7 @@ class PnPValidation(Callback):
         self._frames: dict[int, list[dict[str, Any]]] = {}
         self._views: list[dict[str, Any]] = []
         self.last_metrics: dict[str, float] = {}
+        self.last_mappings: dict[str, Tensor] = {}
 
     def _reset(self) -> None:
         self._outputs = {}
@@ -358,11 +362,6 @@ class PnPValidation(Callback):
             return metrics
         eye = torch.eye(3, dtype=torch.float64)
 
-        def symmetry_table(data: dict[str, Any]) -> dict[str, int]:
-            return {
-                c: int(s) for c, s in zip(data["category"], data["symmetry"].tolist(), strict=True)
-            }
-
         def errors_after(data: dict[str, Any], mappings: dict[str, Tensor]) -> Tensor:
             R = apply_category_mappings(data["R_pred"], data["category"], mappings, default=eye)
             err = symmetric_rotation_error_deg(data["R_gt"], R, data["symmetry"])
@@ -370,19 +369,19 @@ class PnPValidation(Callback):
 
         mappings: dict[str, Tensor] = {}
         if mp is not None and bool(mp["ok"].any()):
-            ok = mp["ok"]
-            cats = [c for c, o in zip(mp["category"], ok.tolist(), strict=True) if o]
             mappings = fit_category_mappings(
-                mp["R_pred"][ok],
-                mp["R_gt"][ok],
-                cats,
-                symmetry_table(mp),
+                mp["R_pred"],
+                mp["R_gt"],
+                mp["category"],
+                mp["symmetry"],
+                ok=mp["ok"],
                 inlier_deg=self.inlier_deg,
             )
             mp_summary = summarize(errors_after(mp, mappings), mp["category"])
             metrics[f"{p}/mapping_acc30"] = mp_summary["overall/acc30"]
         else:
             rank_zero_warn("PnPValidation: no mapping poses; the identity mapping is used")
+        self.last_mappings = mappings
 
         frames = _gather_objects(self._frames.get(self._mapping_idx, []))
         if frames:
