@@ -21,7 +21,8 @@ The learned frame differs from a dataset's object frame by a fixed rotation per 
   :func:`~lightning_canon.eval.fit_category_mappings`) and applied to the test predictions. A
   test category absent from the mapping set (e.g. the synthetic world's held-out categories)
   uses the mapping pooled over the mapping set's asymmetric (class 1) images
-  (``mapping_source = global``): the frame is meant to be shared by all categories. This is the headline number.
+  (``mapping_source = global``): the frame is meant to be shared by all categories. This is
+  the headline number.
 - ``unmapped``: the raw predictions, ``B = I``.
 - ``oracle``: per category, the best of the 24 cube rotations chosen ON THE TEST SET (the
   research code's protocol). It is tuned on the data it scores, so it is an upper bound, always
