@@ -142,4 +142,4 @@ def test_cli_oa2_source(tmp_path: Path, capsys) -> None:
     capsys.readouterr()
     bad = convert_main([*args, "--objectron-source", "oa2", "--frame-stride", "5"])
     assert bad == 2
-    assert capsys.readouterr().err.strip().startswith("error: --frame-stride")
+    assert capsys.readouterr().err.strip().startswith("python -m data_prep.benchmarks: error: --frame-stride")

@@ -183,5 +183,5 @@ def test_cli_categories(roots, tmp_path: Path, capsys) -> None:
         )
         assert code == 2
         err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and err[0].startswith("error: ")
+        assert len(err) == 1 and err[0].startswith("python -m data_prep.benchmarks: error: ")
     assert not (tmp_path / "x").exists()
