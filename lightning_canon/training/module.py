@@ -22,6 +22,8 @@ from typing import Any
 
 import torch
 from lightning.pytorch import LightningModule
+from lightning.pytorch.plugins.precision import MixedPrecision
+from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor, nn
 
 from lightning_canon.data import schema
@@ -95,7 +97,9 @@ class CanonModule(LightningModule):
         betas: AdamW betas.
         fused_optimizer: PyTorch's fused AdamW (one kernel for all parameters: about half the
             optimiser time of the CPU demo). Off by default: under mixed precision Lightning
-            refuses gradient clipping with a fused optimiser.
+            refuses gradient clipping with a fused optimiser, so a trainer with both
+            (``precision: bf16-mixed`` and ``gradient_clip_val > 0``) gets the plain AdamW,
+            with a warning.
         warmup_steps: linear warm-up steps.
         tau: initial softmax temperature (``TemperatureSchedule`` updates it every step).
         readout: 3D point per pixel at inference: ``"argmax"`` vertex or ``"expected"`` point
@@ -103,6 +107,10 @@ class CanonModule(LightningModule):
         mask_threshold: inference foreground threshold on ``sigmoid(mask_logits)``.
         pnp_reproj_px: PnP RANSAC threshold, in feature-grid pixels.
         pnp_min_points: fewest foreground pixels for a pose ("no pose" below).
+        compile_network: ``torch.compile`` the network's forward (``True``, or a dict of
+            ``torch.compile`` arguments, e.g. ``{"mode": "max-autotune"}``); the alignment,
+            renders, labels, losses and PnP stay eager. The network is compiled in place
+            (``nn.Module.compile``): parameter names and checkpoints are unchanged.
     """
 
     def __init__(
@@ -130,6 +138,7 @@ class CanonModule(LightningModule):
         mask_threshold: float = 0.5,
         pnp_reproj_px: float = 4.0,
         pnp_min_points: int = 10,
+        compile_network: bool | dict[str, Any] = False,
     ) -> None:
         super().__init__()
         with warnings.catch_warnings():
@@ -140,6 +149,8 @@ class CanonModule(LightningModule):
         if readout not in READOUTS:
             raise ValueError(f"readout must be one of {READOUTS}, got {readout!r}")
         self.net = net
+        if compile_network:
+            net.compile(**({} if compile_network is True else dict(compile_network)))
         self.aligner = aligner if aligner is not None else SequenceAligner()
         canonical = build_canonical_mesh(mesh, n_per_edge, num_vertices, mesh_path)
         self.register_buffer("vertices", canonical.vertices.float())
@@ -436,8 +447,20 @@ class CanonModule(LightningModule):
             total = trainer.max_steps if trainer.max_steps and trainer.max_steps > 0 else 1
         return int(total)
 
-    def make_optimizer(self) -> torch.optim.AdamW:
-        """AdamW on three groups: decay / no_decay (norms, biases, embeddings) / LoRA."""
+    def _fused_refused(self) -> bool:
+        """Whether the trainer would refuse a fused optimiser (mixed precision + clipping)."""
+        trainer = self._trainer
+        if trainer is None:
+            return False
+        mixed = isinstance(trainer.precision_plugin, MixedPrecision)
+        return mixed and float(trainer.gradient_clip_val or 0.0) > 0.0
+
+    def make_optimizer(self, fused: bool | None = None) -> torch.optim.AdamW:
+        """AdamW on three groups: decay / no_decay (norms, biases, embeddings) / LoRA.
+
+        Args:
+            fused: PyTorch's fused kernel; ``None`` means ``fused_optimizer``.
+        """
         groups = split_parameters(self.net)
         hp = self.hparams
         param_groups = []
@@ -451,13 +474,21 @@ class CanonModule(LightningModule):
             param_groups.append(
                 {"params": groups["lora"], "lr": hp.lora_lr, "weight_decay": hp.weight_decay}
             )
-        extra = {"fused": True} if hp.fused_optimizer else {}
+        fused = hp.fused_optimizer if fused is None else fused
+        extra = {"fused": True} if fused else {}
         return torch.optim.AdamW(param_groups, lr=hp.lr, betas=tuple(hp.betas), **extra)
 
     def configure_optimizers(self) -> dict[str, Any]:
         """:meth:`make_optimizer` with a per-step cosine schedule (linear warm-up)."""
         hp = self.hparams
-        optimizer = self.make_optimizer()
+        fused = hp.fused_optimizer
+        if fused and self._fused_refused():
+            rank_zero_warn(
+                "fused_optimizer is ignored: Lightning refuses gradient clipping with a fused "
+                f"optimiser under precision={self.trainer.precision!r}; the plain AdamW is used"
+            )
+            fused = False
+        optimizer = self.make_optimizer(fused)
         total = self._total_steps()
         min_ratio = hp.min_lr / hp.lr if hp.lr > 0 else 1.0
         scheduler = torch.optim.lr_scheduler.LambdaLR(

@@ -155,3 +155,34 @@ def test_ddp_two_cpu_processes(tiny):
     )
     last = root / "runs" / "ddp" / "version_0" / "checkpoints" / "last.ckpt"
     assert torch.load(last, map_location="cpu", weights_only=False)["global_step"] == 3
+
+
+def test_bf16_mixed_fit_and_validate_through_the_entry_point(tiny):
+    # configs/demo.yaml asks for the fused AdamW and gradient clipping, which Lightning refuses
+    # together under mixed precision: the module falls back to the plain AdamW.
+    root, tiny_path = tiny
+    logger = yaml.safe_dump(
+        [
+            {
+                "class_path": "lightning.pytorch.loggers.CSVLogger",
+                "init_args": {"save_dir": str(root / "runs"), "name": "bf16"},
+            }
+        ],
+        default_flow_style=True,
+    )
+    bf16 = ["--trainer.precision", "bf16-mixed", "--trainer.logger", logger]
+    run_cli("fit", *_base(tiny_path), *bf16, "--trainer.max_steps", "3")
+    run_dir = root / "runs" / "bf16" / "version_0"
+    saved = yaml.safe_load((run_dir / "config.yaml").read_text())
+    assert saved["trainer"]["precision"] == "bf16-mixed"
+    rows = _metrics(run_dir)
+    losses = [float(r["train/loss"]) for r in rows if r.get("train/loss")]
+    assert len(losses) == 3 and all(torch.isfinite(torch.tensor(losses)))
+    assert any(r.get("val/acc30") for r in rows)
+    last = run_dir / "checkpoints" / "last.ckpt"
+    ckpt = torch.load(last, map_location="cpu", weights_only=False)
+    assert ckpt["global_step"] == 3
+    assert all(v.dtype != torch.bfloat16 for v in ckpt["state_dict"].values())
+    run_cli("validate", *_base(tiny_path), *bf16, "--ckpt_path", str(last))
+    rows = _metrics(root / "runs" / "bf16" / "version_1")
+    assert any(r.get("val/acc30") for r in rows)
