@@ -6,10 +6,11 @@ Two copies of the demo module (``configs/demo.yaml``, same random weights), one 
 ``compile_network=True``. Each times the network forward + backward with fixed upstream
 gradients (``bench_step``'s ``network`` part) on a batch of random crops of the demo's size
 (B groups x K views). The compiled copy's first calls, which compile the no-grad forward
-(validation's), the training forward and its backward, are timed alone (wall time: the compiler's worker processes do not show in this
-process's CPU time). After ``warmup`` further calls each, the two are timed alternately,
-``repeats`` times each, as process CPU time (one intra-op thread by default, so that CPU time
-is the single-core time however loaded the machine), and the medians compared.
+(validation's), the training forward and its backward, are timed alone (wall time: the
+compiler's worker processes do not show in this process's CPU time). After ``warmup`` further
+calls each, the two are timed alternately, ``repeats`` times each, as process CPU time (one
+intra-op thread by default, so that CPU time is the single-core time however loaded the
+machine), and the medians compared.
 """
 
 from __future__ import annotations

@@ -49,6 +49,7 @@ import yaml
 from lightning.pytorch.callbacks import Callback
 
 REPO = Path(__file__).resolve().parents[1]
+SECTIONS = ("bench", "train", "rasterize", "ddp")
 PAPER_CONFIG = REPO / "configs" / "paper.yaml"
 DEMO_CONFIG = REPO / "configs" / "demo.yaml"
 
@@ -135,7 +136,9 @@ class _Batches(torch.utils.data.Dataset):
         from benchmarks.bench_gpu import synthetic_batch
 
         self.steps = steps
-        self.batches = [synthetic_batch(groups, views, size, "cpu", seed=i) for i in range(distinct)]
+        self.batches = [
+            synthetic_batch(groups, views, size, "cpu", seed) for seed in range(distinct)
+        ]
 
     def __len__(self) -> int:
         return self.steps
@@ -453,8 +456,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=50, help="training steps of the train run")
     parser.add_argument("--groups", type=int, default=8, help="sequence groups per batch")
     parser.add_argument("--views", type=int, default=4, help="views per group")
-    parser.add_argument("--skip", nargs="*", default=[],
-                        choices=["bench", "train", "rasterize", "ddp"], help="sections to skip")  # fmt: skip
+    parser.add_argument("--skip", nargs="*", default=[], choices=SECTIONS, help="sections to skip")
     args = parser.parse_args(argv)
     if args.steps < 1 or args.groups < 1 or args.views < 1:
         print("gpu_check: --steps, --groups and --views must be positive", file=sys.stderr)
