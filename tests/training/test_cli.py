@@ -157,7 +157,7 @@ def test_ddp_two_cpu_processes(tiny):
     assert torch.load(last, map_location="cpu", weights_only=False)["global_step"] == 3
 
 
-def test_bf16_mixed_fit_and_validate_through_the_entry_point(tiny):
+def test_bf16_mixed_fit_through_the_entry_point(tiny):
     # configs/demo.yaml asks for the fused AdamW and gradient clipping, which Lightning refuses
     # together under mixed precision: the module falls back to the plain AdamW.
     root, tiny_path = tiny
@@ -183,6 +183,4 @@ def test_bf16_mixed_fit_and_validate_through_the_entry_point(tiny):
     ckpt = torch.load(last, map_location="cpu", weights_only=False)
     assert ckpt["global_step"] == 3
     assert all(v.dtype != torch.bfloat16 for v in ckpt["state_dict"].values())
-    run_cli("validate", *_base(tiny_path), *bf16, "--ckpt_path", str(last))
-    rows = _metrics(root / "runs" / "bf16" / "version_1")
-    assert any(r.get("val/acc30") for r in rows)
+    # Reloading and validating a bf16 checkpoint: tests/training/test_precision.py.
