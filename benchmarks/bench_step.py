@@ -8,10 +8,11 @@ thread by default, so that CPU time equals the single-core time however loaded t
 - ``network``: ``net(images, vertices)`` forward, then backward from the two outputs with fixed
   upstream gradients (the loss's own backward is in ``labels_loss``);
 - ``alignment``: ``aligner(...)`` (correspondence statistics + batched RANSAC Wahba), given
-  the step's log-softmax (computed once, for the loss, and timed in ``labels_loss``);
+  the step's log-softmax and its exponential (computed once, shared with the loss, and timed
+  in ``labels_loss``);
 - ``rasterize``: the two renders of the step (SfM cameras, aligned cameras);
-- ``labels_loss``: ``nearest_vertex`` labels, correspondence CE and mask loss, forward and
-  backward down to the network outputs;
+- ``labels_loss``: the shared log-softmax and softmax, ``nearest_vertex`` labels,
+  correspondence CE and mask loss, forward and backward down to the network outputs;
 - ``optimizer``: gradient clipping and one step of the module's AdamW (``make_optimizer``);
 - ``data_wait``: wall time the step blocks in ``next(loader)`` while a real loop of full steps
   runs with the demo's loader workers.
@@ -190,8 +191,10 @@ def step_parts(module, batch: dict[str, Any]) -> dict[str, Callable[[], object]]
     R_cam_seq = batch[schema.BATCH_R].float()
     t = batch[schema.BATCH_T].flatten(0, 1).float()
     seq = module._render(K_feat, R_cam_seq.flatten(0, 1), t, (h, w))
-    # The step computes one log-softmax, for the loss (timed there) and the alignment.
+    # The step computes one log-softmax and its exponential, for the loss (timed there) and
+    # the alignment.
     log_p = torch.log_softmax(cos.float() / module.tau, dim=1)
+    p = log_p.exp()
 
     def alignment():
         # A step past the aligner's start_step: the steady state, RANSAC included.
@@ -203,6 +206,7 @@ def step_parts(module, batch: dict[str, Any]) -> dict[str, Callable[[], object]]
             (seq.mask & valid).view(B, V, h, w),
             step=module.aligner.start_step,
             log_probs=log_p.view(B, V, M, h, w),
+            probs=p.view(B, V, M, h, w),
         )
 
     align = alignment()
@@ -220,8 +224,12 @@ def step_parts(module, batch: dict[str, Any]) -> dict[str, Callable[[], object]]
         supervised = cube.mask & valid
         cos_leaf = cos.detach().requires_grad_()
         mask_leaf = out["mask_logits"].detach().requires_grad_()
-        log_probs = torch.log_softmax(cos_leaf.float() / module.tau, dim=1)
-        corr = correspondence_loss(cos_leaf, labels, supervised, module.tau, log_probs=log_probs)
+        with torch.no_grad():
+            log_probs = torch.log_softmax(cos_leaf.float() / module.tau, dim=1)
+            probs = log_probs.exp()
+        corr = correspondence_loss(
+            cos_leaf, labels, supervised, module.tau, log_probs=log_probs, probs=probs
+        )
         msk = mask_loss(
             mask_leaf,
             cube.mask,

@@ -10,9 +10,23 @@ __all__ = ["boundary_band", "mask_loss", "mask_weights"]
 
 
 def _dilate(mask: Tensor, radius: int) -> Tensor:
-    """Binary dilation with a (2r+1)^2 square; (B, h, w) bool -> bool."""
-    x = mask.float()[:, None]
-    return F.max_pool2d(x, 2 * radius + 1, stride=1, padding=radius)[:, 0] > 0.5
+    """Binary dilation with a (2r+1)^2 square; (B, h, w) bool -> bool.
+
+    Separable: an OR over the 2r + 1 column shifts, then over the 2r + 1 row shifts, of the
+    mask padded with False (outside the image is background), i.e. ``max_pool2d`` with
+    kernel 2r + 1, stride 1 and padding r, without its per-window index bookkeeping.
+    """
+    if radius <= 0:
+        return mask.clone()
+    h, w = mask.shape[-2:]
+    x = F.pad(mask, (radius, radius, radius, radius), value=False)  # (B, h + 2r, w + 2r)
+    rows = x[..., :, 0:w]
+    for k in range(1, 2 * radius + 1):
+        rows = rows | x[..., :, k : k + w]
+    out = rows[..., 0:h, :]
+    for k in range(1, 2 * radius + 1):
+        out = out | rows[..., k : k + h, :]
+    return out
 
 
 def _erode(mask: Tensor, radius: int) -> Tensor:

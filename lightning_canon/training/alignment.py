@@ -86,7 +86,11 @@ def valid_on_grid(valid: Tensor, size: tuple[int, int], threshold: float = 0.5) 
 
 
 def correspondence_statistics(
-    cos_logits: Tensor, tau: float | Tensor, vertices: Tensor, log_probs: Tensor | None = None
+    cos_logits: Tensor,
+    tau: float | Tensor,
+    vertices: Tensor,
+    log_probs: Tensor | None = None,
+    probs: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Matched directions and normalised entropies of the correspondence distributions.
 
@@ -99,6 +103,7 @@ def correspondence_statistics(
         vertices: (M, 3) canonical-mesh vertices.
         log_probs: ``log_softmax_m(cos / tau)`` in fp32 when the caller has it already (the
             training step shares the one of its loss); computed here otherwise.
+        probs: its exponential, likewise (only read together with ``log_probs``).
 
     Returns:
         ``(v_match (..., h, w, 3), entropy (..., h, w))``.
@@ -106,19 +111,24 @@ def correspondence_statistics(
     M = vertices.shape[0]
     if cos_logits.shape[-3] != M:
         raise ValueError(f"cos_logits has {cos_logits.shape[-3]} vertices, the mesh has {M}")
+    for name, value in (("log_probs", log_probs), ("probs", probs)):
+        if value is not None and value.shape != cos_logits.shape:
+            raise ValueError(
+                f"{name} {tuple(value.shape)} and cos_logits {tuple(cos_logits.shape)} differ"
+            )
     if log_probs is None:
         log_p = torch.log_softmax(cos_logits.float() / tau, dim=-3)
-    elif log_probs.shape != cos_logits.shape:
-        raise ValueError(
-            f"log_probs {tuple(log_probs.shape)} and cos_logits {tuple(cos_logits.shape)} differ"
-        )
+        p = log_p.exp()
     else:
         log_p = log_probs.detach().float()
-    p = log_p.exp()
+        p = log_p.exp() if probs is None else probs.detach().float()
+    h, w = cos_logits.shape[-2:]
     entropy = -(p * log_p).sum(dim=-3) / math.log(M)  # (..., h, w)
     directions = F.normalize(vertices.float(), dim=-1)  # (M, 3)
-    v_match = torch.einsum("...mhw,mc->...hwc", p, directions)
-    return F.normalize(v_match, dim=-1), entropy
+    # (3, M) @ (..., M, h*w): a product over the vertex axis in place, without the permuted
+    # copy of p that an einsum to the pixel-major layout makes.
+    v_match = torch.matmul(directions.T, p.flatten(-2)).unflatten(-1, (h, w))  # (..., 3, h, w)
+    return F.normalize(v_match, dim=-3).movedim(-3, -1), entropy
 
 
 def aligned_cameras(R_cam_seq: Tensor, R_cube_seq: Tensor) -> Tensor:
@@ -207,6 +217,7 @@ class SequenceAligner:
         visible: Tensor,
         step: int = 0,
         log_probs: Tensor | None = None,
+        probs: Tensor | None = None,
     ) -> AlignmentResult:
         """Align every sequence.
 
@@ -221,6 +232,7 @@ class SequenceAligner:
             step: training step (seeds the RANSAC draws; before ``start_step`` the identity).
             log_probs: optional (G, K, M, h, w) ``log_softmax_m(cos / tau)`` already computed
                 by the caller (see :func:`correspondence_statistics`).
+            probs: optional (G, K, M, h, w) its exponential, likewise.
 
         Returns:
             An :class:`AlignmentResult`.
@@ -235,7 +247,9 @@ class SequenceAligner:
             )
         device = cos_logits.device
         with torch.autocast(device_type=device.type, enabled=False):
-            v_match, entropy = correspondence_statistics(cos_logits, tau, vertices, log_probs)
+            v_match, entropy = correspondence_statistics(
+                cos_logits, tau, vertices, log_probs, probs
+            )
             weights = (1.0 - entropy).clamp_min(0.0).square() * visible.float()  # (G, K, h, w)
             src = F.normalize(points_seq.float(), dim=-1).reshape(G, K * h * w, 3)
             dst = v_match.reshape(G, K * h * w, 3)

@@ -174,7 +174,13 @@ class CanonModule(LightningModule):
         return rasterize(self.vertices, self.faces, K_feat.float(), R.float(), t.float(), size)
 
     @torch.no_grad()
-    def _align_groups(self, batch: dict[str, Any], cos: Tensor, log_probs: Tensor | None = None):
+    def _align_groups(
+        self,
+        batch: dict[str, Any],
+        cos: Tensor,
+        log_probs: Tensor | None = None,
+        probs: Tensor | None = None,
+    ):
         """Per-sequence alignment of a batch of groups from the network's cosine logits.
 
         Args:
@@ -182,6 +188,7 @@ class CanonModule(LightningModule):
                 t_cam_seq.
             cos: (B*V, M, h, w) cosine logits of the flattened views.
             log_probs: their ``log_softmax_m(cos / tau)`` when already computed.
+            probs: its exponential, likewise.
 
         Returns:
             ``(AlignmentResult, render under the SfM cameras, K_feat (B*V, 3, 3), valid on
@@ -210,6 +217,7 @@ class CanonModule(LightningModule):
                 (seq.mask & valid).view(B, V, h, w),
                 step=self.global_step,
                 log_probs=None if log_probs is None else log_probs.view(B, V, M, h, w),
+                probs=None if probs is None else probs.view(B, V, M, h, w),
             )
         return align, seq, K_feat, valid
 
@@ -231,11 +239,12 @@ class CanonModule(LightningModule):
         out = self(images.flatten(0, 1))  # (B*V, ...)
         cos = out["cos_logits"]  # (B*V, M, h, w)
         h, w = cos.shape[-2:]
-        with torch.autocast(device_type=self.device.type, enabled=False):
-            # One log-softmax for the loss (with its graph) and the alignment (detached).
-            log_p = torch.log_softmax(cos.float() / self.tau, dim=1)
         with torch.no_grad(), torch.autocast(device_type=self.device.type, enabled=False):
-            align, seq, K_feat, valid = self._align_groups(batch, cos, log_p.detach())
+            # One log-softmax and its exponential, shared by the alignment and the loss (whose
+            # gradient is analytic: no graph through them).
+            log_p = torch.log_softmax(cos.detach().float() / self.tau, dim=1)
+            p = log_p.exp()
+            align, seq, K_feat, valid = self._align_groups(batch, cos, log_p, p)
             R_cam_seq = batch[schema.BATCH_R].float()  # (B, V, 3, 3)
             t = batch[schema.BATCH_T].flatten(0, 1).float()  # (B*V, 3)
             if self.aligner.keeps_identity(self.global_step):
@@ -247,7 +256,7 @@ class CanonModule(LightningModule):
             supervised = cube.mask & valid
             entropy, _ = masked_image_mean(align.entropy.flatten(0, 1), supervised)
         self.last_targets = {"labels": labels, "mask": supervised, "valid": valid}
-        corr = correspondence_loss(cos, labels, supervised, self.tau, log_probs=log_p)
+        corr = correspondence_loss(cos, labels, supervised, self.tau, log_probs=log_p, probs=p)
         msk = mask_loss(
             out["mask_logits"],
             cube.mask,
