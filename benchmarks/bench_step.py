@@ -176,7 +176,7 @@ def step_parts(module, batch: dict[str, Any]) -> dict[str, Callable[[], object]]
     from lightning_canon.data import schema
     from lightning_canon.geometry.mesh import nearest_vertex
     from lightning_canon.geometry.pnp import feature_grid_intrinsics
-    from lightning_canon.losses import correspondence_loss, mask_loss
+    from lightning_canon.losses import correspondence_loss, mask_loss, tempered_softmax
     from lightning_canon.training.alignment import aligned_cameras, valid_on_grid
 
     images = batch[schema.BATCH_IMAGE]
@@ -193,8 +193,7 @@ def step_parts(module, batch: dict[str, Any]) -> dict[str, Callable[[], object]]
     seq = module._render(K_feat, R_cam_seq.flatten(0, 1), t, (h, w))
     # The step computes one log-softmax and its exponential, for the loss (timed there) and
     # the alignment.
-    log_p = torch.log_softmax(cos.float() / module.tau, dim=1)
-    p = log_p.exp()
+    log_p, p = tempered_softmax(cos, module.tau)
 
     def alignment():
         # A step past the aligner's start_step: the steady state, RANSAC included.
@@ -224,9 +223,7 @@ def step_parts(module, batch: dict[str, Any]) -> dict[str, Callable[[], object]]
         supervised = cube.mask & valid
         cos_leaf = cos.detach().requires_grad_()
         mask_leaf = out["mask_logits"].detach().requires_grad_()
-        with torch.no_grad():
-            log_probs = torch.log_softmax(cos_leaf.float() / module.tau, dim=1)
-            probs = log_probs.exp()
+        log_probs, probs = tempered_softmax(cos_leaf, module.tau)
         corr = correspondence_loss(
             cos_leaf, labels, supervised, module.tau, log_probs=log_probs, probs=probs
         )

@@ -282,6 +282,15 @@ def _point_chunk(groups: int, points: int, iterations: int, device: torch.device
     return max(256, _CPU_BLOCK_ELEMENTS // max(1, groups * iterations))
 
 
+def _weighted_pair_sum(pairs: Tensor, w: Tensor) -> Tensor:
+    """``sum_i w_i pairs[:, :, i]``: (G, 9, N), (G, N) -> (G, 9) cross-covariances.
+
+    A multiply and a reduction over the contiguous point axis: a (G, 9, N) x (G, N, 1) batched
+    matrix-vector product costs about three times as much on CPU.
+    """
+    return (pairs * w[:, None, :]).sum(-1)
+
+
 def _refit_on_inliers(
     R: Tensor, pairs: Tensor, w: Tensor, cos_thr: float, min_points: int
 ) -> tuple[Tensor, Tensor, Tensor]:
@@ -297,7 +306,7 @@ def _refit_on_inliers(
     cos = torch.bmm(R.reshape(G, 1, 9), pairs)[:, 0]  # (G, N)
     inl = (cos > cos_thr) & (w > 0)
     enough = inl.sum(-1) >= min_points
-    B = torch.bmm(pairs, torch.where(inl, w, 0.0)[..., None]).view(G, 3, 3)
+    B = _weighted_pair_sum(pairs, torch.where(inl, w, 0.0)).view(G, 3, 3)
     fit = _rotation_from_cross_covariance(B, enough)
     return fit.R, fit.ok, inl
 
@@ -369,7 +378,7 @@ def ransac_wahba(
         denom = w.sum(-1).clamp_min(torch.finfo(w.dtype).tiny)  # (G,) total weight
         positive = w > 0
         enough_points = positive.sum(-1) >= sample_size
-        B_all = torch.bmm(pairs, w[..., None])[..., 0]  # (G, 9)
+        B_all = _weighted_pair_sum(pairs, w)  # (G, 9)
         global_fit = _rotation_from_cross_covariance(B_all.view(G, 3, 3), valid)
 
         # 1. hypotheses

@@ -1,6 +1,10 @@
 """Training losses: correspondence cross-entropy and the boundary-weighted mask loss."""
 
-from lightning_canon.losses.correspondence import correspondence_loss, masked_image_mean
+from lightning_canon.losses.correspondence import (
+    correspondence_loss,
+    masked_image_mean,
+    tempered_softmax,
+)
 from lightning_canon.losses.mask import boundary_band, mask_loss, mask_weights
 
 __all__ = [
@@ -9,4 +13,5 @@ __all__ = [
     "mask_loss",
     "mask_weights",
     "masked_image_mean",
+    "tempered_softmax",
 ]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["correspondence_loss", "masked_image_mean"]
+__all__ = ["correspondence_loss", "masked_image_mean", "tempered_softmax"]
 
 
 def masked_image_mean(values: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
@@ -28,6 +28,28 @@ def masked_image_mean(values: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
     n = has.to(values.dtype).sum()
     mean = (per_image * has.to(values.dtype)).sum() / n.clamp_min(1.0)
     return mean, has
+
+
+@torch.no_grad()
+def tempered_softmax(cos_logits: Tensor, tau: float | Tensor) -> tuple[Tensor, Tensor]:
+    """``log_softmax_m(cos / tau)`` and ``softmax_m(cos / tau)`` over dim 1, in fp32, no graph.
+
+    One exponential for both (``y = z - max_m z``, ``p = exp(y) / sum_m exp(y)``,
+    ``log p = y - log sum_m exp(y)``) instead of a log-softmax and a second ``exp``.
+
+    Args:
+        cos_logits: (B, M, ...) logits.
+        tau: softmax temperature.
+
+    Returns:
+        ``(log_probs, probs)``, both (B, M, ...) float32.
+    """
+    z = cos_logits.float() / tau
+    z.sub_(z.amax(dim=1, keepdim=True))
+    p = z.exp()
+    total = p.sum(dim=1, keepdim=True)
+    p.div_(total)
+    return z.sub_(total.log()), p
 
 
 class _TemperedCrossEntropy(torch.autograd.Function):
@@ -125,7 +147,7 @@ def correspondence_loss(
             )
     with torch.no_grad():
         if log_probs is None:
-            log_probs = torch.log_softmax(cos_logits.float() / tau, dim=1)
+            log_probs, probs = tempered_softmax(cos_logits, tau)
         # masked_image_mean as per-pixel weights: mask / (pixels of the image * images).
         m = mask.float()
         count = m.flatten(1).sum(dim=1)  # (B,)

@@ -33,7 +33,12 @@ from lightning_canon.geometry.pnp import (
 )
 from lightning_canon.geometry.rasterize import rasterize
 from lightning_canon.geometry.rotations import project_to_so3
-from lightning_canon.losses import correspondence_loss, mask_loss, masked_image_mean
+from lightning_canon.losses import (
+    correspondence_loss,
+    mask_loss,
+    masked_image_mean,
+    tempered_softmax,
+)
 from lightning_canon.models.network import split_parameters
 from lightning_canon.training.alignment import (
     SequenceAligner,
@@ -242,8 +247,7 @@ class CanonModule(LightningModule):
         with torch.no_grad(), torch.autocast(device_type=self.device.type, enabled=False):
             # One log-softmax and its exponential, shared by the alignment and the loss (whose
             # gradient is analytic: no graph through them).
-            log_p = torch.log_softmax(cos.detach().float() / self.tau, dim=1)
-            p = log_p.exp()
+            log_p, p = tempered_softmax(cos.detach(), self.tau)
             align, seq, K_feat, valid = self._align_groups(batch, cos, log_p, p)
             R_cam_seq = batch[schema.BATCH_R].float()  # (B, V, 3, 3)
             t = batch[schema.BATCH_T].flatten(0, 1).float()  # (B*V, 3)

@@ -8,7 +8,7 @@ accuracy; ``max_pool2d`` dilation for the mask band.
 import torch
 import torch.nn.functional as F
 
-from lightning_canon.losses import correspondence_loss, masked_image_mean
+from lightning_canon.losses import correspondence_loss, masked_image_mean, tempered_softmax
 from lightning_canon.losses.correspondence import _argmax_is_target
 from lightning_canon.losses.mask import _dilate, _erode, boundary_band
 
@@ -85,3 +85,15 @@ def test_morphology_equals_max_pool():
             )
     band = boundary_band(torch.rand(2, 16, 16) < 0.5, width=2, border=2)
     assert band.dtype == torch.bool and not band[:, :2].any()
+
+
+def test_tempered_softmax_equals_log_softmax_and_softmax():
+    torch.manual_seed(3)
+    cos = (torch.rand(3, 11, 4, 5) * 2 - 1).requires_grad_()
+    for tau in (0.01, 0.2, torch.tensor(0.07)):
+        log_p, p = tempered_softmax(cos, tau)
+        assert not log_p.requires_grad and not p.requires_grad
+        torch.testing.assert_close(log_p, torch.log_softmax(cos.detach() / tau, dim=1))
+        torch.testing.assert_close(p, torch.softmax(cos.detach() / tau, dim=1))
+    log_p, p = tempered_softmax(cos.detach().to(torch.bfloat16), 0.2)
+    assert log_p.dtype == p.dtype == torch.float32
