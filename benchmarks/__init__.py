@@ -2,5 +2,5 @@
 
 Each ``bench_*`` module holds one measurement as a plain function returning a dict of figures
 (no work at import); :mod:`benchmarks.__main__` runs them in one process and prints the ratios
-against their targets (issue 8).
+against their targets.
 """

@@ -1,4 +1,4 @@
-"""Run every benchmark in one process and print the ratios against their targets (issue 8).
+"""Run every benchmark in one process and print the ratios against their targets.
 
 Usage::
 
@@ -23,7 +23,7 @@ from typing import Any
 import torch
 
 TARGETS = {
-    "overhead_share": ("<=", 0.15),
+    "overhead_share": ("<=", 0.10),
     "network_vs_matmul": (">=", 0.40),
     "ransac_speedup": (">=", 10.0),
     "loader_vs_consumption": (">=", 3.0),
