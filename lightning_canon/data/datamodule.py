@@ -41,7 +41,13 @@ from lightning_canon.data.augment import (
 )
 from lightning_canon.data.crops import crop_group, deterministic_params, stratified_view_indices
 from lightning_canon.data.manifest import ManifestError, check_shards
-from lightning_canon.data.pipeline import Example, GroupStream, SkipCounter, expand_shards
+from lightning_canon.data.pipeline import (
+    Example,
+    GroupStream,
+    SkipCounter,
+    expand_shards,
+    single_threaded_opencv,
+)
 
 __all__ = [
     "EvalTransform",
@@ -442,6 +448,8 @@ class SequenceGroupDataModule(L.LightningDataModule):
         return self.eval_dataloader(self.heldout_shards)
 
     def _loader(self, stream: GroupStream, persistent: bool) -> DataLoader:
+        if self.num_workers > 0:
+            single_threaded_opencv()
         return DataLoader(
             stream,
             batch_size=None,  # the stream collates in the workers

@@ -56,6 +56,7 @@ __all__ = [
     "collate_examples",
     "expand_shards",
     "partition_shards",
+    "single_threaded_opencv",
     "subset_views",
 ]
 
@@ -63,6 +64,19 @@ Example = dict[str, Any]
 ViewSelector = Callable[[schema.SequenceMeta, np.random.Generator], np.ndarray]
 Transform = Callable[[schema.SequenceGroup, np.random.Generator], Example]
 BatchTransform = Callable[[Example, np.random.Generator], Example]
+
+
+def single_threaded_opencv() -> None:
+    """One OpenCV thread in this process and in the dataloader workers it forks next.
+
+    Each worker decodes and warps small crops, so OpenCV threads inside workers only fight over
+    the cores. The setting must be made here, in the parent: ``cv2.setNumThreads`` in a forked
+    child waits on the parent's pool threads, which the fork did not copy, and can hang forever.
+    """
+    import cv2
+
+    cv2.setNumThreads(1)
+
 
 #: consecutive failures after which a stream gives up (something systematic, not a bad member)
 MAX_CONSECUTIVE_SKIPS = 200
@@ -403,10 +417,9 @@ class GroupStream(IterableDataset):
     def _reader_setup(self) -> tuple[int, int, int, int]:
         if torch.utils.data.get_worker_info() is not None:
             # Many small ops per sample: threads inside each worker only oversubscribe the cores.
+            # (OpenCV's thread count is set in the parent, before the fork: see
+            # ``single_threaded_opencv``; changing it in a forked child can deadlock.)
             torch.set_num_threads(1)
-            import cv2
-
-            cv2.setNumThreads(1)
         return wds.utils.pytorch_worker_info()
 
     def _training_stream(self) -> Iterator[Example]:
