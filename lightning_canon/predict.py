@@ -277,8 +277,9 @@ def load_checkpoint(
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             with allowlist.enforced(not trust):
+                # Inference runs eagerly: a run trained with compile_network stores it.
                 module = CanonModule.load_from_checkpoint(
-                    path, map_location="cpu", weights_only=not needs_trust
+                    path, map_location="cpu", weights_only=not needs_trust, compile_network=False
                 )
     except Exception as exn:
         if refused := allowlist.refused_import(exn):
