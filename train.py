@@ -1,8 +1,9 @@
 """Train, validate, test or predict with lightning_canon: ``python train.py --help``.
 
 See :mod:`lightning_canon.training.cli` for usage; the configs live in ``configs/``. A dataset
-folder that disagrees with its ``manifest.json`` (or that a killed writer left) stops the run
-with one line on stderr and exit code 2.
+folder that disagrees with its ``manifest.json`` (or that a killed writer left), a shard or
+file that does not exist and unusable backbone weights stop the run with one line on stderr
+and exit code 2.
 """
 
 import os
@@ -14,11 +15,6 @@ if __name__ == "__main__":
     # Must be set before torch loads its OpenMP runtime; an explicit setting wins.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-    from lightning_canon.data.manifest import ManifestError
-    from lightning_canon.training.cli import main
+    from lightning_canon.training.cli import run
 
-    try:
-        main()
-    except ManifestError as exn:
-        print(f"error: {exn}", file=sys.stderr)
-        sys.exit(2)
+    sys.exit(run())

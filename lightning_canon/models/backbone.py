@@ -206,7 +206,20 @@ class DINOv3Backbone(nn.Module):
         return feats
 
 
+class WeightsError(ValueError):
+    """Backbone weights that cannot be used (a user mistake: ``train.py`` exits 2 with one line)."""
+
+
 def _load_dinov3(weights: str | None, overrides: dict[str, Any]) -> nn.Module:
+    try:
+        return _load_dinov3_unchecked(weights, overrides)
+    except ValueError as err:
+        if isinstance(err, WeightsError) or weights is None:
+            raise
+        raise WeightsError(str(err)) from err
+
+
+def _load_dinov3_unchecked(weights: str | None, overrides: dict[str, Any]) -> nn.Module:
     from transformers import DINOv3ViTConfig, DINOv3ViTModel
 
     if weights is None:

@@ -40,7 +40,14 @@ from lightning_canon import allowlist
 from lightning_canon.training.module import CanonModule
 from lightning_canon.training.run_folder import claim_run_folder
 
-__all__ = ["SUBCOMMANDS", "CanonArgumentParser", "CanonCLI", "UnusableCheckpointError", "main"]
+__all__ = [
+    "SUBCOMMANDS",
+    "CanonArgumentParser",
+    "CanonCLI",
+    "UnusableCheckpointError",
+    "main",
+    "run",
+]
 
 SUBCOMMANDS = ("fit", "validate", "test", "predict")
 PARSER_MODE = "omegaconf+"
@@ -54,7 +61,7 @@ def parser_kwargs() -> dict[str, Any]:
 
 
 class CanonArgumentParser(LightningArgumentParser):
-    """The CLI's parser: a name refused by the allow-list is reported as one line."""
+    """The CLI's parser: a usage error, a name refused by the allow-list included, is one line."""
 
     def error(self, message: str, ex: Exception | None = None) -> NoReturn:  # noqa: D102
         name = allowlist.refused_import(message) if self.exit_on_error else None
@@ -62,6 +69,9 @@ class CanonArgumentParser(LightningArgumentParser):
             raise allowlist.NotAllowedError(
                 f"{name} is not allowed ({allowlist.rule()}); nothing was imported from it"
             ) from None
+        if self.exit_on_error:  # one line, not jsonargparse's usage screen and indented detail
+            print(f"error: {' '.join(str(message).split())} (see --help)", file=sys.stderr)
+            raise SystemExit(2)
         super().error(message, ex)
 
 
@@ -112,6 +122,8 @@ class CanonCLI(LightningCLI):
         super().parse_arguments(parser, args)
         subcommand = self.config.get("subcommand")
         ckpt_path = self.config[subcommand].get("ckpt_path") if subcommand else None
+        if ckpt_path and Path(ckpt_path).is_dir():
+            raise UnusableCheckpointError(f"--ckpt_path {ckpt_path} is a folder, not a checkpoint")
         if ckpt_path and Path(ckpt_path).is_file():
             _check_resumable(ckpt_path)
 
@@ -141,3 +153,42 @@ def main(args: Sequence[str] | None = None, run: bool = True) -> CanonCLI:
         args=list(args) if args is not None else None,
         run=run,
     )
+
+
+def run(args: Sequence[str] | None = None) -> int:
+    """``train.py``'s entry point: :func:`main`, with user errors as one line and exit code 2.
+
+    A dataset folder that disagrees with its manifest, a shard pattern or file that does not
+    exist and backbone weights that cannot be used are user mistakes found once the run
+    starts, and an interpolation OmegaConf cannot resolve (``${eval:...}``) one found when the
+    config is parsed, or a config file that is not UTF-8 text; they end it with one ``error:``
+    line on stderr, no traceback.
+
+    Returns:
+        The exit code (0 done, 2 bad input or a usage error).
+    """
+    from omegaconf.errors import OmegaConfBaseException
+
+    from lightning_canon.data.manifest import ManifestError
+    from lightning_canon.models.backbone import WeightsError
+
+    user_errors = (
+        ManifestError,
+        FileNotFoundError,
+        UnicodeDecodeError,
+        WeightsError,
+        OmegaConfBaseException,
+    )
+    try:
+        main(args)
+    except SystemExit as exit_:
+        return exit_.code if isinstance(exit_.code, int) else 0 if exit_.code is None else 1
+    except Exception as exn:
+        cause: BaseException | None = exn  # jsonargparse wraps errors raised while building
+        while cause is not None and not isinstance(cause, user_errors):
+            cause = cause.__cause__ or cause.__context__
+        if cause is None:
+            raise
+        print(f"error: {' '.join(str(cause).split())}", file=sys.stderr)
+        return 2
+    return 0
