@@ -49,6 +49,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from data_prep._cli import MAX_IMAGE_SIDE, OneLineParser
 from data_prep.shards import ShardWriter, check_prefix
 from lightning_canon.data import schema
 from lightning_canon.eval.benchmarks import BENCHMARKS, EntryFault, get_adapter, record_to_group
@@ -125,8 +126,8 @@ def _check_arguments(
             if not parent.is_dir():
                 raise BenchmarkInputError(f"--out {out}: {parent} exists and is not a folder")
             break
-    if size < MIN_SIZE:
-        raise BenchmarkInputError(f"--size must be >= {MIN_SIZE}, got {size}")
+    if not MIN_SIZE <= size <= MAX_IMAGE_SIDE:
+        raise BenchmarkInputError(f"--size must be in [{MIN_SIZE}, {MAX_IMAGE_SIDE}], got {size}")
     for flag, value in (
         ("--limit", limit),
         ("--samples-per-shard", samples_per_shard),
@@ -259,7 +260,7 @@ def convert(
 
 
 def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(
+    p = OneLineParser(
         prog="python -m data_prep.benchmarks",
         description="Convert an evaluation benchmark into V=1 evaluation shards.",
     )

@@ -23,7 +23,6 @@ without it is not a complete dataset.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import multiprocessing
@@ -38,6 +37,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from data_prep._cli import MAX_IMAGE_SIDE, OneLineParser, out_folder_problem
 from data_prep.procedural import CATEGORIES, SYMMETRY, ProceduralMesh, make_instance
 from data_prep.shards import ShardWriter, contact_sheet
 from lightning_canon.data import schema
@@ -472,14 +472,13 @@ def check_arguments(
     ):
         if value < least:
             raise ValueError(f"{flag} must be >= {least}, got {value}")
+    if image_size > MAX_IMAGE_SIDE:
+        raise ValueError(f"--image-size must be <= {MAX_IMAGE_SIDE}, got {image_size}")
     if not 0.0 <= val_fraction < 1.0:
         raise ValueError(f"--val-fraction must be in [0, 1), got {val_fraction}")
-    out = Path(out_dir)
-    for parent in (out, *out.parents):
-        if parent.exists():
-            if not parent.is_dir():
-                raise ValueError(f"--out {out}: {parent} exists and is not a folder")
-            break
+    problem = out_folder_problem(out_dir)
+    if problem is not None:
+        raise ValueError(problem)
 
 
 # ----------------------------------------------------------------------------- dataset
@@ -615,7 +614,7 @@ def generate_dataset(
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Command-line entry point (``python -m data_prep.synthetic --help``)."""
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="python -m data_prep.synthetic", description=__doc__.split("\n\n")[0]
     )
     parser.add_argument("--out", required=True, help="output folder")

@@ -39,10 +39,10 @@ with their reason. Nothing is written outside ``--out`` and no file name is deri
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import io
 import json
+import math
 import multiprocessing
 import os
 import queue
@@ -59,6 +59,7 @@ from typing import Any
 
 import numpy as np
 
+from data_prep._cli import MAX_IMAGE_SIDE, OneLineParser, out_folder_problem
 from data_prep.uco3d_format import (
     MetadataError,
     SequenceAnnotation,
@@ -835,7 +836,7 @@ def convert(cfg: ConvertConfig, show_progress: bool = True) -> dict[str, Any]:
 
 
 def _parse(argv: Sequence[str] | None) -> ConvertConfig:
-    p = argparse.ArgumentParser(
+    p = OneLineParser(
         prog="python -m data_prep.uco3d", description="uCO3D -> lightning_canon training shards."
     )
     p.add_argument("--root", type=Path, required=True, help="uCO3D dataset root")
@@ -860,6 +861,25 @@ def _parse(argv: Sequence[str] | None) -> ConvertConfig:
     p.add_argument("--limit", type=int, default=None, help="first N sequences (sorted)")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
+    for flag, value, least in (
+        ("--views", a.views, 1),
+        ("--groups-per-sequence", a.groups_per_sequence, 1),
+        ("--min-views", a.min_views, 1),
+        ("--size", a.size, 8),
+        ("--sequences-per-shard", a.sequences_per_shard, 1),
+        ("--points", a.points, 1),
+        ("--workers", a.workers, 0),
+        ("--decode-threads", a.decode_threads, 1),
+        ("--limit", 1 if a.limit is None else a.limit, 1),
+    ):
+        if value < least:
+            p.error(f"{flag} must be >= {least}, got {value}")
+    if a.size > MAX_IMAGE_SIDE:
+        p.error(f"--size must be <= {MAX_IMAGE_SIDE}, got {a.size}")
+    if not (a.margin >= 0.0 and math.isfinite(a.margin)):  # NaN fails too
+        p.error(f"--margin must be a finite number >= 0, got {a.margin}")
+    if out_folder_problem(a.out) is not None:
+        p.error(out_folder_problem(a.out))
     return ConvertConfig(
         root=a.root,
         out=a.out,
