@@ -713,6 +713,8 @@ def evaluate(
             raise InputError(f"{name} must be >= 1, got {value}")
     if batch_size < 1:
         raise InputError(f"--batch-size must be >= 1, got {batch_size}")
+    if num_workers < 0:
+        raise InputError(f"--num-workers must be >= 0, got {num_workers}")
     if mask_threshold is not None and not 0.0 <= mask_threshold < 1.0:
         raise InputError(f"--mask-threshold must be in [0, 1), got {mask_threshold}")
     check_crop_size(crop_size)

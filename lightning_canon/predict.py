@@ -107,6 +107,7 @@ DEFAULT_CROP_SIZE = 64
 DEFAULT_CROP_PADDING = 0.1
 DEFAULT_MAX_PIXELS = 64_000_000
 MIN_IMAGE_SIDE = 8
+MAX_CROP_SIZE = 4096  # a crop this side is already 200 MB of activations per image
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".gif", ".ppm")
 GREY = 0.5  # crop border fill, as the training crops (128 / 255)
 OVERLAY_MAX_SIDE = 1024
@@ -846,9 +847,11 @@ def check_output_folder(out: str | Path, flag: str = "--out") -> Path:
 
 
 def check_crop_size(crop_size: int | None) -> None:
-    """Raise :class:`InputError` for a ``--crop-size`` below the smallest image side."""
-    if crop_size is not None and crop_size < MIN_IMAGE_SIDE:
-        raise InputError(f"--crop-size must be >= {MIN_IMAGE_SIDE}, got {crop_size}")
+    """Raise :class:`InputError` for a ``--crop-size`` outside [8, :data:`MAX_CROP_SIZE`]."""
+    if crop_size is not None and not MIN_IMAGE_SIDE <= crop_size <= MAX_CROP_SIZE:
+        raise InputError(
+            f"--crop-size must be in [{MIN_IMAGE_SIDE}, {MAX_CROP_SIZE}], got {crop_size}"
+        )
 
 
 # --------------------------------------------------------------------------------------- CLI

@@ -167,7 +167,7 @@ def _load_yaml(path: Path) -> dict[str, Any]:
 
     try:
         loaded = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as exn:
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exn:
         raise SweepError(f"cannot read config {path}: {' '.join(str(exn).split())}") from None
     if loaded is None:
         return {}
