@@ -128,6 +128,11 @@ class SkipCounter:
         return out
 
 
+def _named_local_file(name: str) -> bool:
+    """A local shard named as such (no glob, no URL, no ``pipe:``): it must exist."""
+    return not (glob.has_magic(name) or "://" in name or name.startswith("pipe:"))
+
+
 def expand_shards(spec: str | Sequence[str], check_manifest: bool = True) -> list[str]:
     """Shard spec -> sorted list of existing shard files.
 
@@ -137,7 +142,9 @@ def expand_shards(spec: str | Sequence[str], check_manifest: bool = True) -> lis
     (:func:`~lightning_canon.data.manifest.check_shards`; a folder without one warns).
 
     Raises:
-        FileNotFoundError: naming the pattern, when it is empty or matches no existing file.
+        FileNotFoundError: naming the pattern, when it is empty or matches no existing file, or
+            naming a shard that the pattern names as a path (or by braces) and that does not
+            exist: a missing shard is never dropped silently.
         ManifestError: the shards disagree with their folder's manifest.
     """
     parts = [spec] if isinstance(spec, str) else list(spec)
@@ -158,6 +165,9 @@ def expand_shards(spec: str | Sequence[str], check_manifest: bool = True) -> lis
             )
     if not found:
         raise FileNotFoundError(f"shard pattern {spec!r} matches no existing file")
+    for name in (n for part in parts for n in wds.shardlists.expand_urls(part)):
+        if _named_local_file(name) and not os.path.isfile(os.path.expanduser(name)):
+            raise FileNotFoundError(f"shard {name} (named by {spec!r}) does not exist")
     shards = sorted(dict.fromkeys(found))
     if check_manifest:
         for note in check_shards(shards):
