@@ -49,16 +49,24 @@ import queue
 import re
 import sys
 import tarfile
+import tempfile
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from dataclasses import dataclass, fields
+from concurrent.futures import (
+    FIRST_COMPLETED,
+    Future,
+    ProcessPoolExecutor,
+    ThreadPoolExecutor,
+    wait,
+)
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from data_prep.storage import PARTIAL, Store, is_url
 from data_prep.uco3d_format import (
     MetadataError,
     SequenceAnnotation,
@@ -80,11 +88,16 @@ from lightning_canon.data import schema
 __all__ = [
     "ConversionError",
     "ConvertConfig",
+    "build_index",
     "convert",
+    "convert_part",
+    "convert_ray",
     "convert_sequence",
     "crop_view",
     "main",
+    "merge",
     "normalisation",
+    "part_range",
     "sample_key",
     "stratified_groups",
 ]
@@ -93,12 +106,15 @@ MANIFEST = "manifest.json"
 CONFIG = "conversion-{subset}.json"
 PARTS = "parts"
 SET_LIST_INDEX = "set_list_index-{subset}.sqlite"
+#: one per part: its shards' records; merge turns a complete set of them into ``manifest.json``
+PART_MANIFEST = PARTS + "/manifest.{subset}.part-{part}-of-{parts}.json"
+#: default local folder (under the system's temporary folder) for files bound for a URL
+STAGE = "data_prep-uco3d"
 MIN_MASK_PIXELS = 16
 MIN_CLOUD_POINTS = 16
 #: before the pool starts, sequences are tried from the front until one converts; when this
 #: many fail in a row the fault is the dataset's (or the command's), not theirs, and the run stops
 PROBE_SEQUENCES = 16
-_PARTIAL = ".partial"
 _PLAIN_NAME = re.compile(r"^[A-Za-z0-9_-]+$")
 
 
@@ -141,7 +157,7 @@ class ConvertConfig:
     """
 
     root: Path
-    out: Path
+    out: Path | str
     set_list: str = "all-categories"
     subset: str = "train"
     views: int = 24
@@ -159,10 +175,12 @@ class ConvertConfig:
     seed: int = 0
     workers: int = 1
     decode_threads: int = 1
+    part: tuple[int, int] | None = None
+    stage: Path | None = None
 
     def identity(self) -> dict[str, Any]:
         """The fields that decide the shards' bytes (a resumed run must match them)."""
-        skip = {"root", "out", "workers", "decode_threads"}
+        skip = {"root", "out", "workers", "decode_threads", "part", "stage"}
         return {f.name: getattr(self, f.name) for f in fields(self) if f.name not in skip}
 
     def validate(self) -> None:
@@ -177,6 +195,8 @@ class ConvertConfig:
             raise ValueError(f"need decode-threads >= 0, got {self.decode_threads}")
         if self.margin < 0 or self.sequences_per_shard < 1 or self.points < 1:
             raise ValueError("need margin >= 0, sequences-per-shard >= 1 and points >= 1")
+        if self.part is not None and not 0 <= self.part[0] < self.part[1]:
+            raise ValueError(f"--part must be I/N with 0 <= I < N, got {self.part}")
 
 
 # ------------------------------------------------------------------------------- sequence
@@ -501,43 +521,82 @@ def convert_sequence(
 # --------------------------------------------------------------------------------- shards
 
 
-def _write_tar(path: Path, samples: Sequence[dict[str, Any]]) -> tuple[int, str]:
-    """Write encoded samples to ``path`` via ``path.partial`` + rename; return (bytes, sha256).
+def _write_tar(store: Store, name: str, samples: Sequence[dict[str, Any]]) -> tuple[int, str]:
+    """Write encoded samples as ``name`` (staged, then renamed or uploaded); return (bytes,
+    sha256).
 
     Members are ``{key}.{member}`` with fixed metadata (USTAR, mtime 0, uid/gid 0, mode 0644),
     the conventions of :mod:`data_prep.shards`, so equal samples give equal bytes.
     """
-    partial = path.with_name(path.name + _PARTIAL)
-    with tarfile.open(partial, "w", format=tarfile.USTAR_FORMAT) as tar:
+    staged = store.staging_path(name)
+    with tarfile.open(staged, "w", format=tarfile.USTAR_FORMAT) as tar:
         for sample in samples:
             key = sample["__key__"]
-            for name, data in sample.items():
-                if name.startswith("__"):
+            for member, data in sample.items():
+                if member.startswith("__"):
                     continue
-                schema.check_member_safe(name)
-                info = tarfile.TarInfo(f"{key}.{name}")
+                schema.check_member_safe(member)
+                info = tarfile.TarInfo(f"{key}.{member}")
                 info.size = len(data)
                 info.mtime, info.mode, info.uid, info.gid = 0, 0o644, 0, 0
                 info.uname = info.gname = ""
                 tar.addfile(info, io.BytesIO(data))
-    digest = hashlib.sha256(partial.read_bytes()).hexdigest()
-    size = partial.stat().st_size
-    os.replace(partial, path)
-    return size, digest
+    digest = hashlib.sha256()
+    with open(staged, "rb") as f:
+        while chunk := f.read(1 << 22):
+            digest.update(chunk)
+    size = staged.stat().st_size
+    store.commit(staged, name)
+    return size, digest.hexdigest()
 
 
-def _write_json(path: Path, obj: Any) -> None:
-    partial = path.with_name(path.name + _PARTIAL)
-    partial.write_text(json.dumps(obj, indent=1, sort_keys=True))
-    os.replace(partial, path)
+def _write_json(store: Store, name: str, obj: Any, shared: bool = True) -> None:
+    store.write_bytes(name, json.dumps(obj, indent=1, sort_keys=True).encode(), shared=shared)
+
+
+def _read_json(store: Store, name: str) -> Any | None:
+    """The JSON in ``name``, or None if it is missing or unreadable."""
+    try:
+        return json.loads(store.read_text(name))
+    except (OSError, ValueError):
+        return None
+
+
+def _store(cfg: ConvertConfig) -> Store:
+    return Store(cfg.out, stage=cfg.stage)
 
 
 def _shard_name(cfg: ConvertConfig, index: int) -> str:
     return f"{cfg.subset}-{index:06d}.tar"
 
 
-def _part_path(cfg: ConvertConfig, index: int) -> Path:
-    return cfg.out / PARTS / f"{cfg.subset}-{index:06d}.json"
+def _part_record(cfg: ConvertConfig, index: int) -> str:
+    return f"{PARTS}/{cfg.subset}-{index:06d}.json"
+
+
+def _index_path(cfg: ConvertConfig) -> Path:
+    """The set-list index: in ``--out`` when it is a folder, else in the local stage folder
+    (named by the set list's path, size and time, so a changed set list is indexed anew)."""
+    name = SET_LIST_INDEX.format(subset=cfg.subset)
+    if not is_url(cfg.out):
+        return Store(cfg.out).local / name
+    source = set_list_path(cfg.root, cfg.set_list).resolve()
+    stat = source.stat()
+    tag = hashlib.sha1(f"{source}:{stat.st_size}:{stat.st_mtime_ns}".encode()).hexdigest()[:12]
+    stage = Path(cfg.stage) if cfg.stage is not None else Path(tempfile.gettempdir()) / STAGE
+    stage.mkdir(parents=True, exist_ok=True)
+    return stage / f"{Path(name).stem}-{tag}.sqlite"
+
+
+def part_range(num_shards: int, part: int, parts: int) -> range:
+    """The shards of part ``part`` of ``parts``: a contiguous range, the ranges of all parts
+    covering ``range(num_shards)`` once (a part may be empty when there are more parts than
+    shards)."""
+    return range(part * num_shards // parts, (part + 1) * num_shards // parts)
+
+
+def part_manifest_name(subset: str, part: int, parts: int) -> str:
+    return PART_MANIFEST.format(subset=subset, part=part, parts=parts)
 
 
 _WORKER: dict[str, Any] = {}
@@ -550,11 +609,7 @@ def _open_inputs(cfg: ConvertConfig) -> tuple[UCO3DMetadata, SetListIndex]:
             _WORKER["meta"].close()
             _WORKER["index"].close()
         meta = UCO3DMetadata(Path(cfg.root) / "metadata.sqlite")
-        index = SetListIndex(
-            set_list_path(cfg.root, cfg.set_list),
-            cfg.subset,
-            cfg.out / SET_LIST_INDEX.format(subset=cfg.subset),
-        )
+        index = SetListIndex(set_list_path(cfg.root, cfg.set_list), cfg.subset, _index_path(cfg))
         _WORKER.update(key=key, meta=meta, index=index)
     return _WORKER["meta"], _WORKER["index"]
 
@@ -571,6 +626,7 @@ def _convert_shard(
 ) -> dict[str, Any]:
     """Convert the sequences of shard ``index``, write its tar and its record; return the record."""
     meta_db, set_index = _open_inputs(cfg)
+    store = _store(cfg)
     progress = _WORKER.get("progress")
     samples, converted, skipped = [], [], []
     start = time.perf_counter()
@@ -606,37 +662,34 @@ def _convert_shard(
         "skipped": skipped,
     }
     if samples:
-        shard = cfg.out / _shard_name(cfg, index)
-        record["bytes"], record["sha256"] = _write_tar(shard, samples)
-        record["file"] = shard.name
+        name = _shard_name(cfg, index)
+        record["bytes"], record["sha256"] = _write_tar(store, name, samples)
+        record["file"] = name
     record["seconds"] = round(time.perf_counter() - start, 4)
-    _write_json(_part_path(cfg, index), record)
+    record = json.loads(json.dumps(record, default=str))
+    _write_json(store, _part_record(cfg, index), record, shared=False)
     return record
 
 
-def _shard_done(cfg: ConvertConfig, index: int) -> dict[str, Any] | None:
+def _shard_done(cfg: ConvertConfig, store: Store, index: int) -> dict[str, Any] | None:
     """The shard's record if the shard is complete (record and tar of the recorded size)."""
-    part = _part_path(cfg, index)
-    if not part.is_file():
+    record = _read_json(store, _part_record(cfg, index))
+    if not isinstance(record, dict):
         return None
-    try:
-        record = json.loads(part.read_text())
-    except (OSError, ValueError):
+    if record.get("file") and store.size(record["file"]) != record.get("bytes"):
         return None
-    if record.get("file"):
-        tar = cfg.out / record["file"]
-        if not tar.is_file() or tar.stat().st_size != record.get("bytes"):
-            return None
     return record
 
 
-def _prepare_out(cfg: ConvertConfig) -> None:
-    cfg.out.mkdir(parents=True, exist_ok=True)
-    (cfg.out / PARTS).mkdir(exist_ok=True)
+def _prepare_out(cfg: ConvertConfig, store: Store) -> None:
+    """Create the output, check (or record) the settings, withdraw the subset from
+    ``manifest.json`` (it is incomplete until merged). Touches no other part's files."""
+    store.makedirs()
+    store.makedirs(PARTS)
     identity = json.loads(json.dumps(cfg.identity()))
-    cfg_path = cfg.out / CONFIG.format(subset=cfg.subset)
-    if cfg_path.is_file():
-        previous = json.loads(cfg_path.read_text())
+    cfg_name = CONFIG.format(subset=cfg.subset)
+    previous = _read_json(store, cfg_name)
+    if previous is not None:
         if previous != identity:
             diff = {k: (previous.get(k), v) for k, v in identity.items() if previous.get(k) != v}
             raise ConversionError(
@@ -644,26 +697,27 @@ def _prepare_out(cfg: ConvertConfig) -> None:
                 "use another --out or delete it"
             )
     else:
-        _write_json(cfg_path, identity)
-    patterns = [
-        (cfg.out, f"{cfg.subset}-*{_PARTIAL}"),
-        (cfg.out / PARTS, f"{cfg.subset}-*{_PARTIAL}"),
-    ]
-    for folder, pattern in patterns:
-        for stale in folder.glob(pattern):
-            stale.unlink()  # leftovers of an interrupted writer; their shard is redone
-    manifest = _read_manifest(cfg.out)
-    if cfg.subset in manifest["splits"]:  # until this run ends, the split is not complete
+        _write_json(store, cfg_name, identity)
+    manifest = _read_manifest(store)
+    if cfg.subset in manifest["splits"]:  # until merged again, the split is not complete
         del manifest["splits"][cfg.subset]
-        _write_json(cfg.out / MANIFEST, manifest)
+        _write_json(store, MANIFEST, manifest)
 
 
-def _read_manifest(out: Path) -> dict[str, Any]:
-    path = out / MANIFEST
-    if path.is_file():
-        manifest = json.loads(path.read_text())
-        if manifest.get("converter") == "data_prep.uco3d":
-            return manifest
+def _drop_own_leftovers(cfg: ConvertConfig, store: Store, shards: range) -> None:
+    """Delete the unfinished files of this part's shards (an interrupted writer's); their shard
+    is redone. Other parts' files are left alone."""
+    if store.local is None:
+        return  # uploads are whole objects: nothing unfinished stays at a URL
+    for i in shards:
+        store.remove(_shard_name(cfg, i) + PARTIAL)
+        store.remove(_part_record(cfg, i) + PARTIAL)
+
+
+def _read_manifest(store: Store) -> dict[str, Any]:
+    manifest = _read_json(store, MANIFEST)
+    if isinstance(manifest, dict) and manifest.get("converter") == "data_prep.uco3d":
+        return manifest
     return {"converter": "data_prep.uco3d", "schema_version": schema.SCHEMA_VERSION, "splits": {}}
 
 
@@ -709,24 +763,15 @@ def _probe(cfg: ConvertConfig, names: Sequence[str]) -> None:
         )
 
 
-def convert(cfg: ConvertConfig, show_progress: bool = True) -> dict[str, Any]:
-    """Run (or resume) the conversion of one subset into ``cfg.out``.
-
-    ``out/manifest.json`` holds one entry per converted subset under ``"splits"``; the entry of
-    ``cfg.subset`` is removed when the run starts and written when it ends.
-
-    Args:
-        cfg: settings.
-        show_progress: draw a tqdm bar (sequences/s and ETA) on stderr.
-    """
-    from tqdm import tqdm
-
+def _start(cfg: ConvertConfig) -> tuple[Store, list[str], list[tuple[int, list[str]]]]:
+    """Validate, check the inputs, prepare the output and plan the shards (all of them)."""
     try:
         cfg.validate()
-    except ValueError as e:
+        store = _store(cfg)
+    except (ValueError, ImportError) as e:
         raise ConversionError(str(e)) from e
     _check_inputs(cfg)
-    _prepare_out(cfg)
+    _prepare_out(cfg, store)
     try:
         _, set_index = _open_inputs(cfg)
     except MetadataError as e:
@@ -736,14 +781,54 @@ def convert(cfg: ConvertConfig, show_progress: bool = True) -> dict[str, Any]:
         names = names[: cfg.limit]
     n = cfg.sequences_per_shard
     tasks = [(i, names[i * n : (i + 1) * n]) for i in range((len(names) + n - 1) // n)]
-    records = {i: r for i, _ in tasks if (r := _shard_done(cfg, i)) is not None}
+    return store, names, tasks
+
+
+def build_index(cfg: ConvertConfig) -> Path:
+    """Build the set-list index of ``cfg`` (the ``index`` step, before parts start); return its
+    path. Parts find it built; without this step the first parts to start build it at once."""
+    try:
+        cfg.validate()
+    except ValueError as e:
+        raise ConversionError(str(e)) from e
+    _check_inputs(cfg)
+    if not is_url(cfg.out):
+        Store(cfg.out).makedirs()
+    try:
+        _, set_index = _open_inputs(cfg)
+    except MetadataError as e:
+        raise ConversionError(str(e)) from e
+    return set_index.index_path
+
+
+def convert_part(
+    cfg: ConvertConfig, show_progress: bool = True, probe: bool = True
+) -> dict[str, Any]:
+    """Convert (or resume) the shards of part ``cfg.part`` (all shards when None) and write its
+    part manifest ``parts/manifest.<subset>.part-I-of-N.json``; return that manifest.
+
+    Args:
+        cfg: settings.
+        show_progress: draw a tqdm bar (sequences/s and ETA) on stderr.
+        probe: before converting, try sequences until one converts (a fault of the whole run
+            stops here); a driver that probed already passes False.
+    """
+    from tqdm import tqdm
+
+    store, names, tasks = _start(cfg)
+    part, parts = cfg.part or (0, 1)
+    num_shards = len(tasks)
+    own = part_range(num_shards, part, parts)
+    _drop_own_leftovers(cfg, store, own)
+    tasks = [tasks[i] for i in own]
+    records = {i: r for i, _ in tasks if (r := _shard_done(cfg, store, i)) is not None}
     pending = [(i, chunk) for i, chunk in tasks if i not in records]
-    if not any(r["converted"] for r in records.values()):  # nothing known good yet: probe
+    if probe and pending and not any(r["converted"] for r in records.values()):
         _probe(cfg, [name for _, chunk in pending for name in chunk])
     bar = tqdm(
         total=sum(len(c) for _, c in pending),
         unit="seq",
-        desc=f"uco3d {cfg.subset}",
+        desc=f"uco3d {cfg.subset}" + (f" part {part}/{parts}" if cfg.part else ""),
         disable=not show_progress,
         smoothing=0.05,
     )
@@ -788,20 +873,169 @@ def convert(cfg: ConvertConfig, show_progress: bool = True) -> dict[str, Any]:
                 except queue.Empty:
                     break
     bar.close()
-    elapsed = time.perf_counter() - start
-    if not any(r["converted"] for r in records.values()):
-        kinds = dict(Counter(s["fault"] for r in records.values() for s in r["skipped"]))
-        raise ConversionError(f"no sequence of {len(names)} converted (skipped by fault: {kinds})")
+    summary = {
+        "converter": "data_prep.uco3d",
+        "subset": cfg.subset,
+        "part": part,
+        "parts": parts,
+        "num_shards": num_shards,
+        "num_sequences": len(names),
+        "config": json.loads(json.dumps(cfg.identity())),
+        "shards": list(own),
+        "records": [records[i] for i, _ in tasks],
+        "timing": {
+            "this_run_seconds": round(time.perf_counter() - start, 3),
+            "this_run_sequences": sum(len(c) for _, c in pending),
+            "workers": cfg.workers,
+        },
+    }
+    _write_json(store, part_manifest_name(cfg.subset, part, parts), summary, shared=False)
+    return summary
 
-    ordered = [records[i] for i, _ in tasks]
+
+def _complete_parts(store: Store, subset: str, parts: int | None) -> list[dict[str, Any]]:
+    """The part manifests of one complete set of parts (all ``I`` of one ``N``)."""
+    pattern = re.compile(rf"{PARTS}/manifest\.{re.escape(subset)}\.part-(\d+)-of-(\d+)\.json")
+    found: dict[int, dict[int, str]] = {}
+    for name in store.list(PARTS, f"manifest.{subset}.part-*-of-*.json"):
+        m = pattern.fullmatch(name)
+        if m and int(m.group(1)) < int(m.group(2)):
+            found.setdefault(int(m.group(2)), {})[int(m.group(1))] = name
+    if parts is not None:
+        found = {parts: found.get(parts, {})}
+    complete = sorted(n for n, have in found.items() if len(have) == n)
+    if not complete:
+        if not any(found.values()):
+            raise ConversionError(
+                f"{store.location} holds no part manifest of subset {subset!r} "
+                f"({PARTS}/manifest.{subset}.part-I-of-N.json): convert its parts first"
+            )
+        n, have = max(found.items(), key=lambda kv: len(kv[1]) / kv[0])
+        missing = [i for i in range(n) if i not in have]
+        shown = ", ".join(f"{i}/{n}" for i in missing[:10]) + (" ..." if len(missing) > 10 else "")
+        raise ConversionError(
+            f"{len(missing)} of {n} parts of subset {subset!r} have not finished: run "
+            f"--part {shown} (again), then merge"
+        )
+    n = complete[0]
+    manifests = []
+    for i in range(n):
+        manifest = _read_json(store, found[n][i])
+        ok = isinstance(manifest, dict) and (manifest.get("part"), manifest.get("parts")) == (i, n)
+        if not ok:
+            raise ConversionError(
+                f"{store.url(found[n][i])} is unreadable: run --part {i}/{n} again"
+            )
+        manifests.append(manifest)
+    return manifests
+
+
+def merge(
+    out: str | os.PathLike, subset: str = "train", parts: int | None = None, hash_workers: int = 8
+) -> dict[str, Any]:
+    """Check the finished parts of ``subset`` in ``out`` and write its entry of ``manifest.json``.
+
+    Every shard is checked once: present, of the recorded size and sha256, listed by exactly one
+    part, the parts covering every shard; no unfinished or unlisted shard of the subset is left.
+
+    Args:
+        out: the output folder or URL of the parts.
+        subset: the subset to merge.
+        parts: N of the parts to merge (default: the one set of parts that is complete).
+        hash_workers: threads reading shards to hash them.
+
+    Returns:
+        The subset's entry of ``manifest.json`` (same layout as a single-process run's).
+    """
+    if not _PLAIN_NAME.match(subset):
+        raise ConversionError(f"--subset must match {_PLAIN_NAME.pattern}, got {subset!r}")
+    store = Store(out)
+    identity = _read_json(store, CONFIG.format(subset=subset))
+    if identity is None:
+        raise ConversionError(
+            f"{out} holds no conversion of subset {subset!r} (no {CONFIG.format(subset=subset)})"
+        )
+    manifests = _complete_parts(store, subset, parts)
+    n = len(manifests)
+    num_shards = {m.get("num_shards") for m in manifests}
+    if len(num_shards) != 1 or any(m.get("config") != identity for m in manifests):
+        raise ConversionError(
+            f"the {n} parts of subset {subset!r} in {out} disagree on the shards or the settings "
+            f"of {CONFIG.format(subset=subset)}: rerun the parts with the same command"
+        )
+    total = num_shards.pop()
+    seen: Counter = Counter()
+    records: dict[int, dict[str, Any]] = {}
+    for m in manifests:
+        own = list(part_range(total, m["part"], n))
+        listed = [int(r["index"]) for r in m["records"]]
+        if m["shards"] != own or listed != own:
+            raise ConversionError(
+                f"part {m['part']}/{n} lists shards {listed[:3]}... but owns {own[:3]}...: "
+                f"run --part {m['part']}/{n} again"
+            )
+        seen.update(listed)
+        records.update({int(r["index"]): r for r in m["records"]})
+    twice = sorted(i for i, c in seen.items() if c > 1)
+    lacking = sorted(set(range(total)) - set(seen))
+    if twice or lacking:
+        raise ConversionError(
+            f"shards listed twice {twice[:5]} or by no part {lacking[:5]} in {out}: merge the "
+            "parts of one --part I/N set"
+        )
+    ordered = [records[i] for i in range(total)]
+    files = {r["file"] for r in ordered if r["file"]}
+    on_disk = store.list("", f"{subset}-*")
+    unfinished = [f for f in on_disk if f.endswith(PARTIAL)]
+    unfinished += [f for f in store.list(PARTS, f"{subset}-*{PARTIAL}")]
+    if unfinished:
+        raise ConversionError(
+            f"{store.url(unfinished[0])} is unfinished: a part is still running or was killed; "
+            "rerun it (it finds its finished shards), then merge"
+        )
+    stray = [f for f in on_disk if re.fullmatch(rf"{re.escape(subset)}-\d{{6}}\.tar", f)]
+    stray = sorted(set(stray) - files)
+    if stray:
+        raise ConversionError(
+            f"{store.url(stray[0])} is listed by no part: the folder mixes conversions; delete it"
+        )
+
+    def check(record: dict[str, Any]) -> str | None:
+        name = record["file"]
+        size = store.size(name)
+        if size is None:
+            return f"{store.url(name)} is missing"
+        if size != record["bytes"]:
+            return f"{store.url(name)} is {size} bytes, its part records {record['bytes']}"
+        if store.sha256(name) != record["sha256"]:
+            return f"{store.url(name)} does not have the sha256 its part records"
+        return None
+
+    with ThreadPoolExecutor(max(1, hash_workers)) as pool:
+        problems = [p for p in pool.map(check, [r for r in ordered if r["file"]]) if p]
+    if problems:
+        shard_part = {
+            r["file"]: (m["part"], n) for m in manifests for r in m["records"] if r["file"]
+        }
+        bad = re.search(rf"{re.escape(subset)}-\d{{6}}\.tar", problems[0]).group(0)
+        i, _ = shard_part[bad]
+        raise ConversionError(
+            f"{problems[0]} ({len(problems)} bad shard(s)): run --part {i}/{n} again, then merge"
+        )
     converted = [c for r in ordered for c in r["converted"]]
     skipped = [s for r in ordered for s in r["skipped"]]
+    if not converted:
+        kinds = dict(Counter(s["fault"] for s in skipped))
+        raise ConversionError(
+            f"no sequence of {manifests[0]['num_sequences']} converted (skipped by fault: {kinds})"
+        )
+    timings = [m["timing"] for m in manifests]
     split = {
-        "config": cfg.identity(),
+        "config": identity,
         "shards": [r["file"] for r in ordered if r["file"]],
         "sequences": len(converted),
         "categories": dict(sorted(Counter(str(c["category"]) for c in converted).items())),
-        "num_sequences": len(names),
+        "num_sequences": manifests[0]["num_sequences"],
         "num_converted": len(converted),
         "num_skipped": len(skipped),
         "num_samples": sum(r["num_samples"] for r in ordered),
@@ -816,32 +1050,119 @@ def convert(cfg: ConvertConfig, show_progress: bool = True) -> dict[str, Any]:
         ],
         "skipped": skipped,
         "timing": {
-            "this_run_seconds": round(elapsed, 3),
-            "this_run_sequences": sum(len(c) for _, c in pending),
-            "workers": cfg.workers,
+            "parts": n,
+            "this_run_seconds": max(t["this_run_seconds"] for t in timings),
+            "this_run_sequences": sum(t["this_run_sequences"] for t in timings),
+            "workers": sum(max(1, int(t["workers"])) for t in timings),
             "median_seconds_per_converted_sequence": round(
-                float(np.median([c["seconds"] for c in converted])) if converted else 0.0, 4
+                float(np.median([c["seconds"] for c in converted])), 4
             ),
             "median_cpu_seconds_per_converted_sequence": round(
-                float(np.median([c["cpu_seconds"] for c in converted])) if converted else 0.0, 4
+                float(np.median([c["cpu_seconds"] for c in converted])), 4
             ),
+            "cpu_seconds_converted": round(sum(c["cpu_seconds"] for c in converted), 3),
         },
     }
     split = json.loads(json.dumps(split, default=str))
-    manifest = _read_manifest(cfg.out)
-    manifest["splits"][cfg.subset] = split
-    _write_json(cfg.out / MANIFEST, manifest)
+    manifest = _read_manifest(store)
+    manifest["splits"][subset] = split
+    _write_json(store, MANIFEST, manifest)
     return split
 
 
-def _parse(argv: Sequence[str] | None) -> ConvertConfig:
+def convert(cfg: ConvertConfig, show_progress: bool = True) -> dict[str, Any]:
+    """Run (or resume) the conversion of one subset into ``cfg.out`` in one process (pool).
+
+    ``manifest.json`` holds one entry per converted subset under ``"splits"``; the entry of
+    ``cfg.subset`` is removed when the run starts and written when it ends. With ``cfg.part``
+    set only that part is converted and the entry is left to :func:`merge`.
+
+    Args:
+        cfg: settings.
+        show_progress: draw a tqdm bar (sequences/s and ETA) on stderr.
+
+    Returns:
+        The subset's entry of ``manifest.json``, or with ``cfg.part`` the part manifest.
+    """
+    summary = convert_part(cfg, show_progress)
+    if cfg.part is not None:
+        return summary
+    if not any(r["converted"] for r in summary["records"]):
+        kinds = dict(Counter(s["fault"] for r in summary["records"] for s in r["skipped"]))
+        raise ConversionError(
+            f"no sequence of {summary['num_sequences']} converted (skipped by fault: {kinds})"
+        )
+    return merge(cfg.out, cfg.subset, parts=1)
+
+
+def _ray_part(cfg: ConvertConfig) -> dict[str, Any]:
+    summary = convert_part(cfg, show_progress=False, probe=False)
+    return {"part": summary["part"], "timing": summary["timing"]}
+
+
+def convert_ray(
+    cfg: ConvertConfig, address: str | None = None, parts: int | None = None
+) -> dict[str, Any]:
+    """Convert on a Ray cluster: one Ray task (one CPU) per part, then :func:`merge`.
+
+    The driver checks the inputs, builds the set-list index and probes the first sequences;
+    the tasks need the same ``--root`` path and ``--out`` (a shared folder or a URL).
+
+    Args:
+        cfg: settings (``part`` must be None; ``workers`` is ignored: one process per task).
+        address: the cluster to join (None: ``RAY_ADDRESS`` or a new local instance). An
+            initialised Ray (``ray.init`` already called) is used as it is.
+        parts: number of parts (default: one per shard).
+    """
+    try:
+        import ray
+    except ImportError:
+        raise ConversionError(
+            "--ray needs ray: pip install -e '.[cluster]' (or pip install ray)"
+        ) from None
+    if cfg.part is not None:
+        raise ConversionError("--ray converts every part: drop --part")
+    if parts is not None and parts < 1:
+        raise ConversionError(f"need --parts >= 1, got {parts}")
+    _, names, tasks = _start(cfg)
+    if not tasks:
+        raise ConversionError(f"subset {cfg.subset!r} holds no sequence")
+    _probe(cfg, names)
+    n = min(parts or len(tasks), len(tasks))
+    if not ray.is_initialized():
+        ray.init(address=address, log_to_driver=False)
+    remote = ray.remote(num_cpus=1, max_retries=2)(_ray_part)
+    refs = [remote.remote(replace(cfg, part=(i, n), workers=0)) for i in range(n)]
+    ray.get(refs)
+    return merge(cfg.out, cfg.subset, parts=n)
+
+
+def _parse_part(text: str | None) -> tuple[int, int] | None:
+    if text is None:
+        return None
+    m = re.fullmatch(r"(\d+)/(\d+)", text.strip())
+    if not m or not int(m.group(1)) < int(m.group(2)):
+        raise ConversionError(f"--part must be I/N with 0 <= I < N, got {text!r}")
+    return int(m.group(1)), int(m.group(2))
+
+
+def _location(text: str) -> str | Path:
+    return text if is_url(text) else Path(text.removeprefix("file://"))
+
+
+def _parse(argv: Sequence[str] | None) -> tuple[ConvertConfig, argparse.Namespace]:
     p = argparse.ArgumentParser(
-        prog="python -m data_prep.uco3d", description="uCO3D -> lightning_canon training shards."
+        prog="python -m data_prep.uco3d",
+        description="uCO3D -> lightning_canon training shards. Steps other than converting: "
+        "'python -m data_prep.uco3d index ...' (build the set-list index before parts start) "
+        "and 'python -m data_prep.uco3d merge --out OUT' (check the parts, write manifest.json).",
     )
     p.add_argument("--root", type=Path, required=True, help="uCO3D dataset root")
     p.add_argument("--set-list", default="all-categories", help="set_lists_<name>.sqlite")
     p.add_argument("--subset", default="train", help="subset of the set list (train, val)")
-    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument(
+        "--out", type=_location, required=True, help="output folder or URL (s3://, memory://)"
+    )
     p.add_argument("--views", type=int, default=24, help="V views stored per sample")
     p.add_argument("--groups-per-sequence", type=int, default=1, help="G samples per sequence")
     p.add_argument("--min-views", type=int, default=4, help="skip sequences with fewer frames")
@@ -859,8 +1180,23 @@ def _parse(argv: Sequence[str] | None) -> ConvertConfig:
     p.add_argument("--no-alignment", action="store_true", help="identity R_seq_src (no-PCA)")
     p.add_argument("--limit", type=int, default=None, help="first N sequences (sorted)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--part", default=None, help="I/N: convert only part I of N (then run merge once)"
+    )
+    p.add_argument(
+        "--ray",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="ADDRESS",
+        help="run the parts as Ray tasks, then merge (no ADDRESS: RAY_ADDRESS or a local Ray)",
+    )
+    p.add_argument("--parts", type=int, default=None, help="with --ray: parts (default: shards)")
+    p.add_argument(
+        "--stage", type=Path, default=None, help="local folder for shards bound for a URL"
+    )
     a = p.parse_args(argv)
-    return ConvertConfig(
+    cfg = ConvertConfig(
         root=a.root,
         out=a.out,
         set_list=a.set_list,
@@ -878,26 +1214,94 @@ def _parse(argv: Sequence[str] | None) -> ConvertConfig:
         seed=a.seed,
         workers=a.workers,
         decode_threads=a.decode_threads,
+        stage=a.stage,
     )
+    return cfg, a
 
 
-def main(argv: Sequence[str] | None = None) -> None:
-    """CLI entry point (see the module docstring)."""
-    cfg = _parse(argv)
-    try:
-        manifest = convert(cfg, show_progress=True)
-    except (ConversionError, MetadataError) as e:
-        print(f"python -m data_prep.uco3d: error: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
+def _fail(e: Exception) -> None:
+    print(f"python -m data_prep.uco3d: error: {e}", file=sys.stderr)
+    raise SystemExit(2) from None
+
+
+def _report(manifest: dict[str, Any], out: Any) -> None:
     t = manifest["timing"]
     rate = t["this_run_sequences"] / t["this_run_seconds"] if t["this_run_seconds"] > 0 else 0.0
     print(
         f"{manifest['num_converted']} converted, {manifest['num_skipped']} skipped "
-        f"{manifest['skipped_by_fault']}, {len(manifest['shards'])} shards in {cfg.out}; "
+        f"{manifest['skipped_by_fault']}, {len(manifest['shards'])} shards in {out}; "
         f"this run: {t['this_run_sequences']} sequences in {t['this_run_seconds']:.1f} s "
-        f"({rate:.3f} seq/s with {cfg.workers} worker(s))",
+        f"({rate:.3f} seq/s with {t['workers']} worker(s) in {t['parts']} part(s))",
         file=sys.stderr,
     )
+
+
+def _main_merge(argv: Sequence[str]) -> None:
+    p = argparse.ArgumentParser(
+        prog="python -m data_prep.uco3d merge",
+        description="Check every shard of the finished parts once and write manifest.json.",
+    )
+    p.add_argument("--out", type=_location, required=True, help="output folder or URL")
+    p.add_argument("--subset", default="train")
+    p.add_argument("--parts", type=int, default=None, help="N of the parts (default: the one set)")
+    a = p.parse_args(argv)
+    try:
+        manifest = merge(a.out, a.subset, parts=a.parts)
+    except (ConversionError, ImportError, OSError) as e:
+        _fail(e)
+    _report(manifest, a.out)
+
+
+def _main_index(argv: Sequence[str]) -> None:
+    p = argparse.ArgumentParser(
+        prog="python -m data_prep.uco3d index",
+        description="Build the set-list index that every part of a conversion reads.",
+    )
+    p.add_argument("--root", type=Path, required=True)
+    p.add_argument("--set-list", default="all-categories")
+    p.add_argument("--subset", default="train")
+    p.add_argument("--out", type=_location, required=True, help="output folder or URL")
+    p.add_argument("--stage", type=Path, default=None)
+    a = p.parse_args(argv)
+    cfg = ConvertConfig(a.root, a.out, set_list=a.set_list, subset=a.subset, stage=a.stage)
+    try:
+        path = build_index(cfg)
+    except (ConversionError, MetadataError) as e:
+        _fail(e)
+    print(path)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """CLI entry point (see the module docstring)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["merge"]:
+        return _main_merge(argv[1:])
+    if argv[:1] == ["index"]:
+        return _main_index(argv[1:])
+    cfg, a = _parse(argv)
+    try:
+        if a.ray is not None:
+            if a.part is not None:
+                raise ConversionError("--ray converts every part: drop --part")
+            manifest = convert_ray(cfg, address=a.ray or None, parts=a.parts)
+        else:
+            if a.parts is not None:
+                raise ConversionError("--parts goes with --ray; for one part use --part I/N")
+            cfg = replace(cfg, part=_parse_part(a.part))
+            manifest = convert(cfg, show_progress=True)
+    except (ConversionError, MetadataError) as e:
+        _fail(e)
+    if cfg.part is not None:
+        t = manifest["timing"]
+        print(
+            f"part {cfg.part[0]}/{cfg.part[1]}: shards {manifest['shards'][:1]}..."
+            f"{manifest['shards'][-1:]} done ({t['this_run_sequences']} sequences converted "
+            f"in {t['this_run_seconds']:.1f} s); merge once every part is done: "
+            f"python -m data_prep.uco3d merge --out {cfg.out} --subset {cfg.subset}",
+            file=sys.stderr,
+        )
+        return
+    _report(manifest, cfg.out)
 
 
 if __name__ == "__main__":

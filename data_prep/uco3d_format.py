@@ -51,6 +51,7 @@ import math
 import os
 import sqlite3
 import struct
+import uuid
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -385,8 +386,9 @@ class SetListIndex:
 
     The uCO3D set-list table has no index; looking a sequence up in it scans ~34M rows. The
     subset's ``(sequence_name, frame_number)`` pairs are therefore copied once into
-    ``index_path`` (under the output folder) with an index on ``sequence_name``; a finished
-    copy is reused by later (resumed) runs.
+    ``index_path`` (under the output folder, or a local stage folder when the output is a URL)
+    with an index on ``sequence_name``; a finished copy is reused by later (resumed) runs and by
+    the other parts of a conversion. Building is safe when several processes race to build it.
 
     Args:
         set_list_file: ``set_lists_<name>.sqlite``.
@@ -403,8 +405,11 @@ class SetListIndex:
     @staticmethod
     def _build(set_list_file: Path, subset: str, index_path: Path) -> None:
         _connect_read_only(set_list_file, "set list").close()
-        partial = index_path.with_name(index_path.name + ".partial")
-        partial.unlink(missing_ok=True)
+        # A unique temporary name: processes racing to build the same index (the parts of one
+        # conversion on several machines) each build their own copy and rename it; the last
+        # rename wins and every copy is the same.
+        token = f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        partial = index_path.with_name(f"{index_path.name}.{token}.partial")
         db = sqlite3.connect(partial)
         try:
             db.execute("ATTACH DATABASE ? AS src", (f"file:{set_list_file.resolve()}?mode=ro",))
@@ -418,8 +423,11 @@ class SetListIndex:
             db.execute("DETACH DATABASE src")
         except sqlite3.Error as e:
             raise MetadataError(f"{set_list_file.name}: {type(e).__name__}: {e}") from e
-        finally:
+        except BaseException:
             db.close()
+            partial.unlink(missing_ok=True)
+            raise
+        db.close()
         os.replace(partial, index_path)
 
     def sequence_names(self) -> list[str]:

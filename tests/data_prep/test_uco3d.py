@@ -460,7 +460,8 @@ def test_malicious_name_stays_inside_out(world, converted):
     for p in out.iterdir():
         assert p.name in allowed or (p.name.startswith("train-") and p.suffix == ".tar"), p
     for p in (out / PARTS).iterdir():
-        assert p.name.startswith("train-") and p.suffix == ".json"
+        part_manifest = re.fullmatch(r"manifest\.train\.part-\d+-of-\d+\.json", p.name)
+        assert part_manifest or (p.name.startswith("train-") and p.suffix == ".json"), p
 
 
 # --------------------------------------------------------------------------------- resume
