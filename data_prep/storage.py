@@ -126,6 +126,7 @@ class Store:
             found = [p.name for p in base.iterdir() if p.is_file()]
         else:
             base_remote = self._remote(folder).rstrip("/") if folder else self._root
+            self._fs.invalidate_cache(base_remote)  # other machines may have written since
             try:
                 entries = self._fs.ls(base_remote, detail=True)
             except FileNotFoundError:

@@ -253,6 +253,42 @@ def test_memory_url_output_equals_local(world):
     fs.rm("/uco3d-scale", recursive=True)
 
 
+@pytest.fixture
+def s3_server(monkeypatch):
+    """A local S3 (moto's server) that s3fs reaches through ``AWS_ENDPOINT_URL``."""
+    pytest.importorskip("s3fs")
+    server_mod = pytest.importorskip("moto.server")
+    server = server_mod.ThreadedMotoServer(port=0, verbose=False)
+    server.start()
+    host, port = server.get_host_and_port()
+    env = dict(AWS_ENDPOINT_URL=f"http://{host}:{port}", AWS_ACCESS_KEY_ID="test")
+    env.update(AWS_SECRET_ACCESS_KEY="test", AWS_DEFAULT_REGION="us-east-1")
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    import fsspec
+
+    fs = fsspec.filesystem("s3", skip_instance_cache=True)
+    fs.mkdir("shards")
+    yield fs
+    server.stop()
+
+
+def test_s3_output_equals_local(world, s3_server, tmp_path):
+    _, root, reference, ref_split, _ = world
+    for i in range(2):
+        cfg = _config(root, "s3://shards/uco3d", part=(i, 2), stage=tmp_path / "stage")
+        convert(cfg, show_progress=False)
+    assert merge("s3://shards/uco3d")["shard_files"] == ref_split["shard_files"]
+    s3_server.invalidate_cache()
+    remote = {
+        Path(p).name: hashlib.sha256(s3_server.cat_file(p)).hexdigest()
+        for p in s3_server.glob("shards/uco3d/train-*.tar")
+    }
+    assert remote == _hashes(reference)
+    assert not [p for p in s3_server.find("shards/uco3d") if p.endswith(".partial")]
+    assert not list((tmp_path / "stage").rglob("*.partial"))  # staged shards are removed
+
+
 def test_racing_index_builds_are_safe(world, tmp_path):
     _, root, _, _, _ = world
     index = tmp_path / "set_list_index-train.sqlite"
