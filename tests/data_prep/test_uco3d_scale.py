@@ -289,6 +289,52 @@ def test_s3_output_equals_local(world, s3_server, tmp_path):
     assert not list((tmp_path / "stage").rglob("*.partial"))  # staged shards are removed
 
 
+FAKE_SBATCH = """#!{python}
+# A stand-in for Slurm's sbatch: runs the --wrap command at once, for each array index with
+# SLURM_ARRAY_TASK_ID / SLURM_ARRAY_TASK_COUNT set as Slurm sets them; logs its arguments.
+import json, os, subprocess, sys
+args = sys.argv[1:]
+opts = dict(a[2:].split("=", 1) for a in args if a.startswith("--") and "=" in a)
+with open(os.environ["FAKE_SBATCH_LOG"], "a") as log:
+    log.write(json.dumps(opts) + "\\n")
+ids = [None]
+if "array" in opts:
+    lo, hi = map(int, opts["array"].split("-"))
+    ids = list(range(lo, hi + 1))
+for i in ids:
+    env = dict(os.environ)
+    if i is not None:
+        env.update(SLURM_ARRAY_TASK_ID=str(i), SLURM_ARRAY_TASK_COUNT=str(len(ids)))
+    if subprocess.run(["bash", "-c", opts["wrap"]], env=env).returncode:
+        sys.exit(1)
+print(1000 + len(open(os.environ["FAKE_SBATCH_LOG"]).readlines()))
+"""
+
+
+@pytest.mark.slow
+def test_slurm_script_runs_an_array_then_a_merge(world, tmp_path):
+    """scripts/uco3d_slurm.sh against a stand-in sbatch: index, 3 array tasks, merge afterok."""
+    _, root, reference, _, _ = world
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    sbatch = bin_dir / "sbatch"
+    sbatch.write_text(FAKE_SBATCH.format(python=sys.executable))
+    sbatch.chmod(0o755)
+    log = tmp_path / "sbatch.log"
+    out = tmp_path / "slurm out"  # a space: the commands must be quoted
+    env = {**os.environ, "PYTHONPATH": str(REPO), "FAKE_SBATCH_LOG": str(log)}
+    env.update(PATH=f"{bin_dir}:{os.environ['PATH']}", CPUS_PER_TASK="0")
+    args = [str(a) for a in CONVERT_ARGS if a not in ("--workers", "0")]
+    cmd = ["bash", str(REPO / "scripts" / "uco3d_slurm.sh"), str(root), str(out), "3", *args]
+    done = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    calls = [json.loads(line) for line in log.read_text().splitlines()]
+    assert calls[0]["array"] == "0-2" and "--part $SLURM_ARRAY_TASK_ID/" in calls[0]["wrap"]
+    assert calls[1]["dependency"] == "afterok:1001" and " merge " in calls[1]["wrap"]
+    assert _hashes(out) == _hashes(reference)
+    assert _listed_once(out)["timing"]["parts"] == 3
+
+
 def test_racing_index_builds_are_safe(world, tmp_path):
     _, root, _, _, _ = world
     index = tmp_path / "set_list_index-train.sqlite"
