@@ -3,8 +3,11 @@
 Usage::
 
     python -m data_prep.uco3d --root UCO3D_ROOT --set-list all-categories --subset train \
-        --out DIR [--views V] [--groups-per-sequence G] [--size S] [--margin M] [--workers W] \
-        [--sequences-per-shard N] [--points P] [--no-alignment] [--limit N] [--decode-threads T]
+        --out DIR_OR_URL [--views V] [--groups-per-sequence G] [--size S] [--margin M] \
+        [--workers W] [--sequences-per-shard N] [--points P] [--no-alignment] [--limit N] \
+        [--decode-threads T] [--part I/P | --ray [ADDRESS] [--parts P]] [--stage DIR]
+    python -m data_prep.uco3d index --root UCO3D_ROOT [--set-list L] [--subset S] --out OUT
+    python -m data_prep.uco3d merge --out OUT [--subset S] [--parts P]
 
 What one sequence becomes: ``G`` shard samples (default 1) of ``V`` views each (default 24),
 picked by stratified temporal sampling (the annotated frames, sorted by timestamp, cut into ``V``
@@ -23,18 +26,24 @@ frame where a sequence has no stored alignment; ``center_src`` and ``scale`` mak
 points of that cloud.
 
 Scale and robustness: the sorted sequence list is cut into shards of ``N`` sequences; shard ``i``
-is one unit of work (a process-pool task) written as ``{subset}-{i:06d}.tar.partial`` and renamed,
-then recorded by ``parts/{subset}-{i:06d}.json``. A rerun skips every shard whose record and tar
-are in place and redoes the rest, so an interrupted run finishes with the same bytes as an
-uninterrupted one (sampling is seeded by sequence name, members have fixed tar metadata). A
+is one unit of work (a process-pool task) written as ``{subset}-{i:06d}.tar.partial`` and renamed
+(or, for a URL ``--out``, staged locally and uploaded whole), then recorded by
+``parts/{subset}-{i:06d}.json``. ``--part I/P`` converts the contiguous shard range of part ``I``
+(:func:`part_range`) and writes ``parts/manifest.{subset}.part-I-of-P.json``; a part deletes only
+its own unfinished files, so parts run side by side on many machines (a Slurm array, Ray tasks:
+:func:`convert_ray`). :func:`merge` checks every shard of one complete set of parts once (size,
+sha256, listed exactly once) and writes ``manifest.json``; a run without ``--part`` is part
+``0/1`` and its merge. A rerun skips every shard whose record and tar are in place and redoes the
+rest, so an interrupted run finishes with the same bytes as an uninterrupted one (sampling is
+seeded by sequence name, members have fixed tar metadata), whichever way the work was split. A
 sequence with a missing cloud or video, an unreadable frame, an empty mask, malformed metadata or
 a path leaving the root is skipped and reported by kind; the run goes on. A fault of the whole
 run (a wrong root, set list or subset, metadata without the owner's tables and columns, the first
 :data:`PROBE_SEQUENCES` sequences all failing, nothing converted) raises
 :class:`ConversionError`: the command line prints one line and exits with status 2.
-``manifest.json`` (written last) lists shards (with sha256), converted sequences and skipped ones
-with their reason. Nothing is written outside ``--out`` and no file name is derived from metadata
-(sample keys are sanitised).
+``manifest.json`` (written last, by the merge) lists shards (with sha256), converted sequences
+and skipped ones with their reason. Nothing is written outside ``--out`` (and ``--stage`` for a
+URL) and no file name is derived from metadata (sample keys are sanitised).
 """
 
 from __future__ import annotations
