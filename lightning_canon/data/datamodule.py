@@ -20,6 +20,7 @@ geometric-augmentation schedule) and the count of skipped corrupt samples
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import tarfile
@@ -32,7 +33,7 @@ import torch
 from lightning.pytorch.utilities import rank_zero_warn
 from torch.utils.data import DataLoader
 
-from lightning_canon.data import schema
+from lightning_canon.data import schema, storage
 from lightning_canon.data.augment import (
     GeometricAugmentation,
     PhotometricAugmentation,
@@ -42,6 +43,9 @@ from lightning_canon.data.augment import (
 from lightning_canon.data.crops import crop_group, deterministic_params, stratified_view_indices
 from lightning_canon.data.manifest import ManifestError, check_shards
 from lightning_canon.data.pipeline import Example, GroupStream, SkipCounter, expand_shards
+
+#: ``train_sampling`` choices: shards with replacement, or in passes without
+TRAIN_SAMPLING = frozenset({"resampled", "passes"})
 
 __all__ = [
     "EvalTransform",
@@ -180,7 +184,10 @@ class SequenceGroupDataModule(L.LightningDataModule):
         num_points: P, points per group.
         num_workers: dataloader workers per loader.
         shuffle_buffer: raw samples in each training worker's shuffle buffer.
-        epoch_groups: groups per training epoch over all ranks (the stream is resampled).
+        epoch_groups: groups per training epoch over all ranks (the stream is infinite).
+        train_sampling: how the training stream draws shards: ``"resampled"``, with replacement
+            per reader; ``"passes"``, without replacement, every shard once per pass over all
+            ranks and workers (:mod:`lightning_canon.data.pipeline`).
         geometric_aug_start_step: global step from which geometric augmentation runs.
         photometric_aug: colour jitter, grayscale and blur on training crops.
         pca_alignment: keep the PCA-aligned sequence frame; False undoes ``meta.R_seq_src`` on
@@ -208,6 +215,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
         num_workers: int = 2,
         shuffle_buffer: int = 256,
         epoch_groups: int = 2048,
+        train_sampling: str = "resampled",
         geometric_aug_start_step: int = 7500,
         photometric_aug: bool = True,
         pca_alignment: bool = True,
@@ -228,6 +236,10 @@ class SequenceGroupDataModule(L.LightningDataModule):
                 raise ValueError(f"{name} must be >= 1, got {value}")
         if num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {num_workers}")
+        if train_sampling not in TRAIN_SAMPLING:
+            raise ValueError(
+                f"train_sampling must be one of {sorted(TRAIN_SAMPLING)}, got {train_sampling!r}"
+            )
         self.train_shards = train_shards
         self.val_shards = val_shards
         self.mapping_shards = mapping_shards
@@ -241,6 +253,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
         self.num_workers = num_workers
         self.shuffle_buffer = shuffle_buffer
         self.epoch_groups = epoch_groups
+        self.train_sampling = train_sampling
         self.geometric_aug_start_step = geometric_aug_start_step
         self.photometric_aug = photometric_aug
         self.pca_alignment = pca_alignment
@@ -344,6 +357,14 @@ class SequenceGroupDataModule(L.LightningDataModule):
         trainer = getattr(self, "trainer", None)
         return int(trainer.world_size) if trainer is not None else 1
 
+    def _ranks(self) -> dict[str, int]:
+        """The trainer's (rank, world size) for the streams, read in the main process: a worker
+        started by spawn or forkserver cannot see ``torch.distributed``."""
+        trainer = getattr(self, "trainer", None)
+        if trainer is None:
+            return {}
+        return {"rank": int(trainer.global_rank), "world_size": int(trainer.world_size)}
+
     def train_dataloader(self) -> DataLoader:
         """Infinite resampled stream cut into epochs of ``epoch_groups`` groups (over all ranks)."""
         readers = max(1, self.num_workers)
@@ -364,6 +385,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
             transform,
             self.groups_per_batch,
             resampled=True,
+            replacement=self.train_sampling == "resampled",
             epoch_batches=math.ceil(batches_per_rank / readers),
             num_workers=self.num_workers,
             shuffle_buffer=self.shuffle_buffer,
@@ -372,6 +394,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
             skip_counter=self._skip_counter,
             # decode only the K views used; the transform then keeps all K of them
             select_views=StratifiedViews(self.views_per_group),
+            **self._ranks(),
         )
         return self._loader(stream, persistent=True)
 
@@ -406,6 +429,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
             max_groups=self.max_eval_groups if max_groups is None else max_groups,
             seed=self.seed,
             skip_counter=self._skip_counter,
+            **self._ranks(),
         )
         return self._loader(stream, persistent=False)
 
@@ -460,7 +484,10 @@ def _check_labelled(name: str, shard: str) -> None:
     """
     members: set[str] = set()
     try:
-        with tarfile.open(shard) as tar:
+        with (
+            contextlib.closing(storage.open_shard(shard)) as stream,
+            tarfile.open(fileobj=stream, mode="r|*") as tar,
+        ):
             key = None
             for info in tar:
                 stem, _, member = info.name.partition(".")
@@ -468,7 +495,7 @@ def _check_labelled(name: str, shard: str) -> None:
                     break
                 key = stem
                 members.add(member)
-    except (OSError, tarfile.TarError):
+    except (OSError, tarfile.TarError, ValueError):
         return
     if members and schema.GROUND_TRUTH not in members:
         raise ValueError(

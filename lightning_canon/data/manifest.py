@@ -18,6 +18,9 @@ folder:
 * a writer's unfinished ``*.partial`` file is an error: without a manifest in the folder, any
   one; with a manifest, one of the same name prefix as the shards read (a converter that keeps
   its old manifest while it writes, ``data_prep.benchmarks``, was killed or is running);
+* the folder may be local or on an object store (``s3://bucket/prefix/``, any fsspec URL,
+  :mod:`lightning_canon.data.storage`): the same checks list the prefix; ``pipe:`` shards
+  cannot be listed and give a note;
 * a folder without a manifest otherwise (shards written by hand or another tool), or with a
   manifest in no known layout, gives a note: the shards are read unchecked.
 """
@@ -28,8 +31,9 @@ import json
 import os
 import re
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
+
+from lightning_canon.data import storage
 
 __all__ = ["MANIFEST", "ManifestError", "ManifestWarning", "check_shards"]
 
@@ -74,10 +78,15 @@ def _prefix(name: str) -> str | None:
     return match.group("prefix") if match else None
 
 
-def _check_folder(folder: Path, selected: list[str]) -> str | None:
-    path = folder / MANIFEST
-    if not path.is_file():
-        partial = sorted(p.name for p in folder.glob(f"*{_PARTIAL}"))
+def _check_folder(folder: str, selected: list[str]) -> str | None:
+    path = storage.join(folder, MANIFEST)
+    try:
+        on_store = storage.list_folder(folder)
+        text = storage.read_text(path)
+    except OSError as exn:
+        raise ManifestError(f"cannot list {folder} ({type(exn).__name__}: {exn})") from None
+    if text is None:
+        partial = sorted(n for n in on_store if n.endswith(_PARTIAL))
         if partial:
             raise ManifestError(
                 f"{folder} has no {MANIFEST} and holds {partial[0]}: a writer was interrupted "
@@ -88,8 +97,8 @@ def _check_folder(folder: Path, selected: list[str]) -> str | None:
             "(data_prep writes one last; a folder without it may hold an unfinished run)"
         )
     try:
-        listing = _listed(json.loads(path.read_text()))
-    except (OSError, ValueError) as exn:
+        listing = _listed(json.loads(text))
+    except ValueError as exn:
         raise ManifestError(f"{path} is unreadable ({type(exn).__name__}: {exn})") from None
     if listing is None:
         return f"{path} lists no shards in a known layout: shards read unchecked"
@@ -97,32 +106,32 @@ def _check_folder(folder: Path, selected: list[str]) -> str | None:
     for name in selected:
         if name not in names:
             raise ManifestError(
-                f"{folder / name} is not listed in {path}: the folder mixes shards of different "
-                "runs, or the run writing it has not finished"
+                f"{storage.join(folder, name)} is not listed in {path}: the folder mixes shards "
+                "of different runs, or the run writing it has not finished"
             )
     prefixes = {_prefix(n) for n in selected} - {None}
-    on_disk = {p.name for p in folder.iterdir() if _prefix(p.name) in prefixes}
+    on_disk = {n for n in on_store if _prefix(n) in prefixes}
     writing = sorted(
-        p.name for p in folder.glob(f"*{_PARTIAL}") if _prefix(p.name[: -len(_PARTIAL)]) in prefixes
+        n for n in on_store if n.endswith(_PARTIAL) and _prefix(n[: -len(_PARTIAL)]) in prefixes
     )
     if writing:
         raise ManifestError(
-            f"{folder / writing[0]} is an unfinished shard: a writer is running or was "
-            f"interrupted in {folder}, so its shards may not be those {path} lists"
+            f"{storage.join(folder, writing[0])} is an unfinished shard: a writer is running or "
+            f"was interrupted in {folder}, so its shards may not be those {path} lists"
         )
     for name in sorted(n for n in names if _prefix(n) in prefixes):
         if name not in on_disk:
             raise ManifestError(f"{path} lists {name}, which is missing from {folder}")
-        if name in sizes and os.path.getsize(folder / name) != sizes[name]:
+        if name in sizes and on_store[name] != sizes[name]:
             raise ManifestError(
-                f"{folder / name} is {os.path.getsize(folder / name)} bytes, {path} records "
+                f"{storage.join(folder, name)} is {on_store[name]} bytes, {path} records "
                 f"{sizes[name]}: the shard was replaced or truncated"
             )
     stray = sorted(on_disk - names)
     if stray:
         raise ManifestError(
-            f"{folder / stray[0]} is not listed in {path}: the folder mixes shards of different "
-            "runs; delete the stray shards or write the folder again"
+            f"{storage.join(folder, stray[0])} is not listed in {path}: the folder mixes shards "
+            "of different runs; delete the stray shards or write the folder again"
         )
     return None
 
@@ -137,12 +146,26 @@ def check_shards(shards: Sequence[str | os.PathLike]) -> list[str]:
         ManifestError: a manifest disagrees with the shards, or a folder holds a killed
             writer's leftovers.
     """
-    by_folder: dict[Path, list[str]] = {}
+    by_folder: dict[str, list[str]] = {}
     for shard in shards:
-        path = Path(shard).resolve()
-        by_folder.setdefault(path.parent, []).append(path.name)
+        shard = os.fspath(shard)
+        if storage.is_pipe(shard):
+            by_folder.setdefault(storage.PIPE, []).append(shard)
+            continue
+        name = (
+            os.path.basename(os.path.realpath(storage.local_path(shard)))
+            if not storage.is_remote(shard)
+            else shard.rsplit("/", 1)[-1]
+        )
+        by_folder.setdefault(storage.folder_of(shard), []).append(name)
     notes = []
     for folder, names in by_folder.items():
+        if folder == storage.PIPE:
+            notes.append(
+                f"{len(names)} {storage.PIPE} shard(s) are read unchecked "
+                "(a command's output has no folder or manifest to hold it against)"
+            )
+            continue
         note = _check_folder(folder, names)
         if note is not None:
             notes.append(note)

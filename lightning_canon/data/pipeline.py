@@ -6,10 +6,22 @@ Stream of one reader (one DataLoader worker of one rank)::
         --(shuffle raw bytes)--> schema.decode_sample --> transform(group, rng) --> example
         --(collate B examples)--> batch_transform(batch, rng) --> batch
 
-* **Training** (``resampled=True``): ``wds.ResampledShards`` draws shards with replacement, seeded
-  per (seed, rank, worker), an infinite stream; each ``iter()`` yields the next ``epoch_batches``
-  batches of that same stream (the stream and its shuffle buffer survive epochs in persistent
-  workers). ``gt.json`` members are dropped while the tar is read, so ground truth is never
+* **Training** (``resampled=True``): an infinite stream; each ``iter()`` yields the next
+  ``epoch_batches`` batches of that same stream (the stream and its shuffle buffer survive epochs
+  in persistent workers). Shards are drawn either
+
+  - with replacement (``replacement=True``): ``wds.ResampledShards``, seeded per (seed, rank,
+    worker); any shard may be read by several readers, or none, in a given stretch; or
+  - in passes without replacement (``replacement=False``): pass ``e`` shuffles the shard list
+    with (seed, e), the same on every reader, and reader ``p`` of ``n`` (as for evaluation,
+    below) reads shards ``p, p + n, ...`` of it (:func:`pass_shards`), then goes on to pass
+    ``e + 1``; with fewer than ``n`` shards every reader reads the pass's shards and keeps raw
+    samples ``j % n == p``. The shuffle buffer drains at the end of each pass, so over a pass
+    every sample is read once, by exactly one reader. A pass
+    is a *data* epoch: it is the trainer's epoch (``epoch_batches`` per reader) only when every
+    reader holds as many groups as it reads per epoch (equal shards, a multiple of ``n`` of
+    them); otherwise readers move on to the next pass at slightly different times.
+ ``gt.json`` members are dropped while the tar is read, so ground truth is never
   decoded, nor even held in memory.
 * **Evaluation** (``resampled=False``): every group exactly once over all ranks and workers.
   Partition ``p = rank * num_workers + worker`` of ``n = world_size * num_workers`` reads shards
@@ -30,11 +42,10 @@ Stream of one reader (one DataLoader worker of one rank)::
 
 from __future__ import annotations
 
-import glob
 import io
+import itertools
 import json
 import multiprocessing as mp
-import os
 import random
 import warnings
 from collections.abc import Callable, Iterator, Sequence
@@ -45,7 +56,7 @@ import torch
 import webdataset as wds
 from torch.utils.data import IterableDataset
 
-from lightning_canon.data import schema
+from lightning_canon.data import schema, storage
 from lightning_canon.data.manifest import ManifestWarning, check_shards
 
 __all__ = [
@@ -56,6 +67,7 @@ __all__ = [
     "collate_examples",
     "expand_shards",
     "partition_shards",
+    "pass_shards",
     "subset_views",
 ]
 
@@ -131,8 +143,11 @@ class SkipCounter:
 def expand_shards(spec: str | Sequence[str], check_manifest: bool = True) -> list[str]:
     """Shard spec -> sorted list of existing shard files.
 
-    ``spec`` is a list of paths or a string of comma-separated parts; each part may use brace
-    notation (``dir/train-{000000..000009}.tar``) and glob wildcards (``dir/train-*.tar``).
+    ``spec`` is a list of paths or URLs or a string of comma-separated parts; each part may use
+    brace notation (``dir/train-{000000..000009}.tar``) and glob wildcards (``dir/train-*.tar``).
+    A part is a local path, a ``file://`` URL, an fsspec URL (``s3://bucket/prefix/train-*.tar``:
+    the glob lists the bucket) or a ``pipe:`` command (kept as it is, unchecked); see
+    :mod:`lightning_canon.data.storage`.
     With ``check_manifest`` the shards are held against their folders' ``manifest.json``
     (:func:`~lightning_canon.data.manifest.check_shards`; a folder without one warns).
 
@@ -148,14 +163,8 @@ def expand_shards(spec: str | Sequence[str], check_manifest: bool = True) -> lis
         )
     found: list[str] = []
     for part in parts:
-        for path in wds.shardlists.expand_urls(os.path.expanduser(part)):
-            found.extend(
-                sorted(glob.glob(path))
-                if glob.has_magic(path)
-                else [path]
-                if os.path.isfile(path)
-                else []
-            )
+        for url in wds.shardlists.expand_urls(part):
+            found.extend(storage.expand_pattern(url))
     if not found:
         raise FileNotFoundError(f"shard pattern {spec!r} matches no existing file")
     shards = sorted(dict.fromkeys(found))
@@ -182,6 +191,26 @@ def partition_shards(
         )
     p, n = rank * num_workers + worker, world_size * num_workers
     return list(shards[p::n])
+
+
+def pass_shards(
+    shards: Sequence[str],
+    seed: int,
+    epoch: int,
+    rank: int,
+    world_size: int,
+    worker: int,
+    num_workers: int,
+) -> list[str]:
+    """Shards of reader (rank, worker) in training pass ``epoch`` without replacement.
+
+    The shard list is permuted with (``seed``, ``epoch``), identically on every reader, then
+    split by :func:`partition_shards`: over one pass the readers' shards are disjoint and cover
+    ``shards``, and which reader reads which shard changes from pass to pass.
+    """
+    order = np.random.default_rng([seed, epoch]).permutation(len(shards))
+    permuted = [shards[i] for i in order]
+    return partition_shards(permuted, rank, world_size, worker, num_workers)
 
 
 def collate_examples(examples: Sequence[Example]) -> Example:
@@ -267,7 +296,9 @@ class GroupStream(IterableDataset):
         shards: shard paths (already expanded, see :func:`expand_shards`).
         transform: ``(group, rng) -> example`` (crops; see :mod:`lightning_canon.data.crops`).
         batch_size: groups per batch B.
-        resampled: infinite training stream (``wds.ResampledShards``) instead of one pass.
+        resampled: infinite training stream instead of one pass.
+        replacement: a resampled stream draws shards with replacement (``wds.ResampledShards``);
+            False: in passes, every shard once per pass over all readers (module docstring).
         with_ground_truth: decode ``gt.json``; otherwise it is dropped while reading the tar.
         epoch_batches: batches per ``iter()`` *per reader* for a resampled stream.
         num_workers: DataLoader workers (for ``len()``: ``epoch_batches * max(1, num_workers)``).
@@ -279,6 +310,9 @@ class GroupStream(IterableDataset):
         drop_last: drop a last incomplete batch (never matters for the resampled stream).
         select_views: ``(meta, rng) -> view indices`` chosen before decoding (only those views
             are decoded and passed to ``transform``, in that order), or None for all views.
+        rank, world_size: this process's place among the training processes, as the trainer
+            knows it; None: read in each reader from ``RANK``/``WORLD_SIZE`` or
+            ``torch.distributed`` (``wds.utils.pytorch_worker_info``). Give both or neither.
     """
 
     def __init__(
@@ -288,6 +322,7 @@ class GroupStream(IterableDataset):
         batch_size: int,
         *,
         resampled: bool = False,
+        replacement: bool = True,
         with_ground_truth: bool = False,
         epoch_batches: int | None = None,
         num_workers: int = 0,
@@ -298,6 +333,8 @@ class GroupStream(IterableDataset):
         skip_counter: SkipCounter | None = None,
         drop_last: bool = False,
         select_views: ViewSelector | None = None,
+        rank: int | None = None,
+        world_size: int | None = None,
     ) -> None:
         super().__init__()
         if not shards:
@@ -306,7 +343,16 @@ class GroupStream(IterableDataset):
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if resampled and (epoch_batches is None or epoch_batches < 1):
             raise ValueError(f"a resampled stream needs epoch_batches >= 1, got {epoch_batches}")
+        if (rank is None) != (world_size is None) or (
+            rank is not None and not 0 <= rank < int(world_size)
+        ):
+            raise ValueError(
+                f"need both 0 <= rank < world_size or neither, got {rank}/{world_size}"
+            )
         self.shards = list(shards)
+        self.replacement = replacement
+        self.rank = rank
+        self.world_size = world_size
         self.transform = transform
         self.batch_size = batch_size
         self.resampled = resampled
@@ -352,7 +398,7 @@ class GroupStream(IterableDataset):
     def _raw_samples(self, urls: Iterator[dict]) -> Iterator[dict]:
         # As wds.tarfile_samples, but keeping the case of member names: the schema's "K.npy" and
         # "R_cam_seq.npy" would otherwise become "k.npy" and "r_cam_seq.npy".
-        streams = wds.tariterators.url_opener(urls, handler=self._tar_handler)
+        streams = _open_shards(urls, handler=self._tar_handler)
         files = wds.tariterators.tar_file_expander(
             streams, handler=self._tar_handler, select_files=self._select_member
         )
@@ -407,16 +453,57 @@ class GroupStream(IterableDataset):
             import cv2
 
             cv2.setNumThreads(1)
-        return wds.utils.pytorch_worker_info()
+        rank, world_size, worker, num_workers = wds.utils.pytorch_worker_info()
+        if self.rank is not None:
+            rank, world_size = int(self.rank), int(self.world_size)
+        return rank, world_size, worker, num_workers
 
     def _training_stream(self) -> Iterator[Example]:
-        rank, _, worker, _ = self._reader_setup()
+        rank, world_size, worker, num_workers = self._reader_setup()
         seeds = [self.seed, rank, worker]
         rng = np.random.default_rng(seeds)
         shuffle_rng = random.Random(int(rng.integers(2**63)))
-        urls = iter(wds.ResampledShards(self.shards, seed=self.seed, deterministic=True))
-        raw = _raw_shuffle(self._raw_samples(urls), self.shuffle_buffer, shuffle_rng)
+        if self.replacement:
+            urls = iter(
+                wds.ResampledShards(
+                    self.shards,
+                    seed=self.seed,
+                    worker_seed=lambda: rank * 1000 + worker,  # wds.utils.pytorch_worker_seed
+                    deterministic=True,
+                )
+            )
+            raw = _raw_shuffle(self._raw_samples(urls), self.shuffle_buffer, shuffle_rng)
+        else:
+            raw = self._passes_without_replacement(
+                rank, world_size, worker, num_workers, shuffle_rng
+            )
         return self._batches(self._groups(raw, rng), rng)
+
+    def _passes_without_replacement(
+        self, rank: int, world_size: int, worker: int, num_workers: int, shuffle_rng: random.Random
+    ) -> Iterator[dict]:
+        """This reader's raw samples, pass after pass; each pass shuffled on its own (the buffer
+        drains at the end of a pass), so that a pass holds every sample once."""
+        p, n = rank * num_workers + worker, world_size * num_workers
+        for epoch in itertools.count():
+            if len(self.shards) >= n:
+                mine = pass_shards(
+                    self.shards, self.seed, epoch, rank, world_size, worker, num_workers
+                )
+                raw = self._raw_samples(iter([{"url": u} for u in mine]))
+            else:
+                order = pass_shards(self.shards, self.seed, epoch, 0, 1, 0, 1)
+                every = self._raw_samples(iter([{"url": u} for u in order]))
+                raw = (s for j, s in enumerate(every) if j % n == p)
+            read = 0
+            for sample in _raw_shuffle(raw, self.shuffle_buffer, shuffle_rng):
+                read += 1
+                yield sample
+            if read == 0:
+                raise RuntimeError(
+                    f"reader {p} of {n} read no sample in training pass {epoch} over "
+                    f"{len(self.shards)} shard(s): they are empty or unreadable"
+                )
 
     def _evaluation_stream(self) -> Iterator[Example]:
         rank, world_size, worker, num_workers = self._reader_setup()
@@ -443,6 +530,20 @@ class GroupStream(IterableDataset):
             if batch is None:
                 return
             yield batch
+
+
+def _open_shards(urls: Iterator[dict], handler: Callable[[BaseException], bool]) -> Iterator[dict]:
+    """As ``wds.tariterators.url_opener``, opening with :func:`storage.open_shard` (fsspec URLs)."""
+    for sample in urls:
+        try:
+            sample["stream"] = storage.open_shard(sample["url"])
+        except Exception as exn:
+            exn.args = (*exn.args, sample["url"])
+            if handler(exn):
+                continue
+            return
+        yield sample
+        sample["stream"].close()  # asked for the next shard: this one is read to its end
 
 
 def _take_while_below(samples: Iterator[dict], limit: float) -> Iterator[dict]:
