@@ -158,6 +158,22 @@ class warnings_as_errors:
         return self._ctx.__exit__(*exc)
 
 
+@pytest.mark.slow  # ~10 s alone, a minute on a loaded machine
+def test_throughput_script_reads_local_and_memory(tmp_path):
+    write_shards(tmp_path, shards=2, groups_per_shard=2, V=4, size=64, P=60)
+    cmd = [sys.executable, "scripts/loader_throughput.py", "--shards", f"{tmp_path}/train-*.tar"]
+    small = ["--batches", "1", "--runs", "1", "--groups-per-batch", "1", "--views", "2"]
+    small += ["--crop-size", "32", "--num-points", "20", "--shuffle-buffer", "0"]
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    proc = subprocess.run([*cmd, "--via-memory", *small], capture_output=True, text=True, cwd=root)
+    assert proc.returncode == 0, proc.stderr
+    assert "memory:///throughput/*.tar" in proc.stdout and "(same run)" in proc.stdout
+    bad = subprocess.run(
+        [*cmd[:3], f"{tmp_path}/none-*.tar"], capture_output=True, text=True, cwd=root
+    )
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "matches no" in bad.stderr
+
+
 # -- s3:// against a local moto server ------------------------------------------------------------
 
 

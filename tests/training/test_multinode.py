@@ -118,6 +118,14 @@ def test_lightning_reads_the_torchrun_task(clean_env):
         env.validate_settings(num_devices=4, num_nodes=3)
 
 
+def test_torchrun_inside_a_slurm_allocation_is_torchelastic(clean_env):
+    for name, value in {**SLURM_TASK, **TORCHRUN_TASK}.items():
+        clean_env.setenv(name, value)
+    clean_env.setenv("NUM_NODES", "2")
+    trainer = cpu_trainer(multinode_trainer_config())
+    assert isinstance(trainer.strategy.cluster_environment, TorchElasticEnvironment)
+
+
 def sbatch_options(text: str) -> dict[str, str]:
     return dict(re.findall(r"^#SBATCH --([\w-]+)=(\S+)", text, flags=re.M))
 
