@@ -25,7 +25,7 @@ import json
 import math
 import tarfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import lightning as L
 import numpy as np
@@ -215,7 +215,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
         num_workers: int = 2,
         shuffle_buffer: int = 256,
         epoch_groups: int = 2048,
-        train_sampling: str = "resampled",
+        train_sampling: Literal["resampled", "passes"] = "resampled",
         geometric_aug_start_step: int = 7500,
         photometric_aug: bool = True,
         pca_alignment: bool = True,
