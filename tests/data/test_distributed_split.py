@@ -9,6 +9,7 @@ independently, so one stretch of the stream repeats some groups and misses other
 
 import collections
 
+import cv2
 import pytest
 import torch
 from torch.utils.data import DataLoader
@@ -23,6 +24,9 @@ WORLD, WORKERS = 2, 2
 
 def keys_per_epoch(paths, epochs, epoch_batches, **kw):
     """keys[epoch] -> list of group keys read by all ranks and workers in that trainer epoch."""
+    # OpenCV's thread count is set in the parent before the workers fork: setting it in a forked
+    # child can wait forever on the parent's pool threads
+    cv2.setNumThreads(1)
     out = [[] for _ in range(epochs)]
     for rank in range(WORLD):
         stream = GroupStream(
