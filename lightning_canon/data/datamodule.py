@@ -20,11 +20,12 @@ geometric-augmentation schedule) and the count of skipped corrupt samples
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import tarfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import lightning as L
 import numpy as np
@@ -32,7 +33,7 @@ import torch
 from lightning.pytorch.utilities import rank_zero_warn
 from torch.utils.data import DataLoader
 
-from lightning_canon.data import schema
+from lightning_canon.data import schema, storage
 from lightning_canon.data.augment import (
     GeometricAugmentation,
     PhotometricAugmentation,
@@ -48,6 +49,9 @@ from lightning_canon.data.pipeline import (
     expand_shards,
     single_threaded_opencv,
 )
+
+#: ``train_sampling`` choices: shards with replacement, or in passes without
+TRAIN_SAMPLING = frozenset({"resampled", "passes"})
 
 __all__ = [
     "EvalTransform",
@@ -186,7 +190,10 @@ class SequenceGroupDataModule(L.LightningDataModule):
         num_points: P, points per group.
         num_workers: dataloader workers per loader.
         shuffle_buffer: raw samples in each training worker's shuffle buffer.
-        epoch_groups: groups per training epoch over all ranks (the stream is resampled).
+        epoch_groups: groups per training epoch over all ranks (the stream is infinite).
+        train_sampling: how the training stream draws shards: ``"resampled"``, with replacement
+            per reader; ``"passes"``, without replacement, every shard once per pass over all
+            ranks and workers (:mod:`lightning_canon.data.pipeline`).
         geometric_aug_start_step: global step from which geometric augmentation runs.
         photometric_aug: colour jitter, grayscale and blur on training crops.
         pca_alignment: keep the PCA-aligned sequence frame; False undoes ``meta.R_seq_src`` on
@@ -214,6 +221,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
         num_workers: int = 2,
         shuffle_buffer: int = 256,
         epoch_groups: int = 2048,
+        train_sampling: Literal["resampled", "passes"] = "resampled",
         geometric_aug_start_step: int = 7500,
         photometric_aug: bool = True,
         pca_alignment: bool = True,
@@ -234,6 +242,10 @@ class SequenceGroupDataModule(L.LightningDataModule):
                 raise ValueError(f"{name} must be >= 1, got {value}")
         if num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {num_workers}")
+        if train_sampling not in TRAIN_SAMPLING:
+            raise ValueError(
+                f"train_sampling must be one of {sorted(TRAIN_SAMPLING)}, got {train_sampling!r}"
+            )
         self.train_shards = train_shards
         self.val_shards = val_shards
         self.mapping_shards = mapping_shards
@@ -247,6 +259,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
         self.num_workers = num_workers
         self.shuffle_buffer = shuffle_buffer
         self.epoch_groups = epoch_groups
+        self.train_sampling = train_sampling
         self.geometric_aug_start_step = geometric_aug_start_step
         self.photometric_aug = photometric_aug
         self.pca_alignment = pca_alignment
@@ -350,6 +363,14 @@ class SequenceGroupDataModule(L.LightningDataModule):
         trainer = getattr(self, "trainer", None)
         return int(trainer.world_size) if trainer is not None else 1
 
+    def _ranks(self) -> dict[str, int]:
+        """The trainer's (rank, world size) for the streams, read in the main process: a worker
+        started by spawn or forkserver cannot see ``torch.distributed``."""
+        trainer = getattr(self, "trainer", None)
+        if trainer is None:
+            return {}
+        return {"rank": int(trainer.global_rank), "world_size": int(trainer.world_size)}
+
     def train_dataloader(self) -> DataLoader:
         """Infinite resampled stream cut into epochs of ``epoch_groups`` groups (over all ranks)."""
         readers = max(1, self.num_workers)
@@ -370,6 +391,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
             transform,
             self.groups_per_batch,
             resampled=True,
+            replacement=self.train_sampling == "resampled",
             epoch_batches=math.ceil(batches_per_rank / readers),
             num_workers=self.num_workers,
             shuffle_buffer=self.shuffle_buffer,
@@ -378,6 +400,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
             skip_counter=self._skip_counter,
             # decode only the K views used; the transform then keeps all K of them
             select_views=StratifiedViews(self.views_per_group),
+            **self._ranks(),
         )
         return self._loader(stream, persistent=True)
 
@@ -412,6 +435,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
             max_groups=self.max_eval_groups if max_groups is None else max_groups,
             seed=self.seed,
             skip_counter=self._skip_counter,
+            **self._ranks(),
         )
         return self._loader(stream, persistent=False)
 
@@ -468,7 +492,10 @@ def _check_labelled(name: str, shard: str) -> None:
     """
     members: set[str] = set()
     try:
-        with tarfile.open(shard) as tar:
+        with (
+            contextlib.closing(storage.open_shard(shard)) as stream,
+            tarfile.open(fileobj=stream, mode="r|*") as tar,
+        ):
             key = None
             for info in tar:
                 stem, _, member = info.name.partition(".")
@@ -476,7 +503,7 @@ def _check_labelled(name: str, shard: str) -> None:
                     break
                 key = stem
                 members.add(member)
-    except (OSError, tarfile.TarError):
+    except (OSError, tarfile.TarError, ValueError):
         return
     if members and schema.GROUND_TRUTH not in members:
         raise ValueError(
