@@ -83,6 +83,8 @@ def _check_folder(folder: str, selected: list[str]) -> str | None:
     try:
         on_store = storage.list_folder(folder)
         text = storage.read_text(path)
+    except UnicodeDecodeError as exn:
+        raise ManifestError(f"{path} is unreadable ({type(exn).__name__}: {exn})") from None
     except OSError as exn:
         raise ManifestError(f"cannot list {folder} ({type(exn).__name__}: {exn})") from None
     if text is None:
