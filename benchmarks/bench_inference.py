@@ -35,8 +35,8 @@ def cube_vertex_count(n_per_edge: int) -> int:
 def vit_s_net_config(num_vertices: int, image_size: int = 256) -> dict[str, Any]:
     """A CanonNet config with a random ViT-S/16 backbone (embed 384, depth 12, heads 6).
 
-    The neck and mesh decoder keep the paper's sizes (DESIGN 6): 512-channel 64x64 map for a
-    256 crop, 6 decoder layers, FFN 2048, 8 heads.
+    The neck and mesh decoder keep the paper's sizes (docs/design.md section 6): 512-channel 64x64
+    map for a 256 crop, 6 decoder layers, FFN 2048, 8 heads.
     """
     return {
         "class_path": "lightning_canon.models.CanonNet",

@@ -162,8 +162,8 @@ def count_network_flops(module, images: torch.Tensor) -> int:
 def step_parts(module, batch: dict[str, Any]) -> dict[str, Callable[[], object]]:
     """Callables for the pieces of ``CanonModule.compute_losses`` on one batch.
 
-    Mirrors the module's step (DESIGN 7-8): every callable runs one piece on inputs the
-    earlier pieces produced once, here, so each can be timed alone.
+    Mirrors the module's step (docs/design.md sections 7-8): every callable runs one piece on
+    inputs the earlier pieces produced once, here, so each can be timed alone.
 
     Args:
         module: a ``CanonModule`` in train mode.

@@ -1,6 +1,6 @@
 """Benchmark: batched RANSAC Wahba against the per-sequence Python loop of the same algorithm.
 
-The problem mimics one training batch of the per-sequence alignment (DESIGN section 7):
+The problem mimics one training batch of the per-sequence alignment (docs/design.md section 7):
 ``groups`` sequences x ``views`` views x ``size`` x ``size`` feature pixels, about half of the
 pixels visible (the rest zero weight, as padding), entropy-like weights in [0, 1], 3 degrees of
 noise and 40% outliers (random directions, lower weights).

@@ -1,5 +1,5 @@
 # CPU demo: the whole method on the embedded synthetic world, from scratch, in < 10 minutes on
-# 2 cores (DESIGN section 12). Generates data/synthetic_demo/ on first use.
+# 2 cores (docs/design.md section 12). Generates data/synthetic_demo/ on first use.
 #   python train.py fit --config configs/demo.yaml
 #   python train.py validate --config configs/demo.yaml               # untrained baseline
 #   python train.py validate --config configs/demo.yaml --ckpt_path runs/demo/version_0/checkpoints/last.ckpt
@@ -105,14 +105,14 @@ model:
     n_per_edge: 6                    # M = 6 n^2 - 12 n + 8 = 152 (expected-point readout)
     corr_weight: 1.0
     mask_weight: 1.0
-    lr: 4.0e-3                       # a small network from scratch (DESIGN 12 used 2e-3)
+    lr: 4.0e-3                       # a small network from scratch (the CPU runs of docs/design.md section 12)
     min_lr: 4.0e-4
     lora_lr: 1.0e-5
     weight_decay: 0.05
     fused_optimizer: true            # fp32 on the CPU: the fused AdamW kernel, half the time
     warmup_steps: 20
     tau: 0.2
-    readout: expected                # expected point sum_m p_m V_m (DESIGN 12)
+    readout: expected                # expected point sum_m p_m V_m (docs/design.md section 12)
     pnp_reproj_px: 4.0
     pnp_min_points: 10
 

@@ -1,4 +1,4 @@
-# Ablation study base (issue 6, docs/study.md): the full method on the embedded synthetic world,
+# Ablation study base (docs/study.md): the full method on the embedded synthetic world,
 # one fixed budget and seed for every row. Rows are this file alone ("full") or this file plus
 # one small diff from configs/ablations/ or configs/study/, run and evaluated by
 #   python -m lightning_canon.sweep --base configs/study.yaml --grid configs/ablations/ --out results/study
@@ -89,7 +89,7 @@ model:
     fused_optimizer: true            # fp32 on the CPU: the fused AdamW kernel, half the time
     warmup_steps: 20
     tau: 0.2
-    readout: expected                # expected point sum_m p_m V_m (DESIGN 12)
+    readout: expected                # expected point sum_m p_m V_m (docs/design.md section 12)
     pnp_reproj_px: 4.0
     pnp_min_points: 10
 

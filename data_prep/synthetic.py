@@ -1,4 +1,4 @@
-"""Generate the synthetic world (DESIGN section 11) as shards in the schema of
+"""Generate the synthetic world (docs/design.md section 11) as shards in the schema of
 :mod:`lightning_canon.data.schema`.
 
 Usage::
@@ -11,7 +11,7 @@ Each sequence is one procedural instance (:mod:`data_prep.procedural`) filmed by
 "reconstructed" the way SfM would: the sequence lives in its own random source frame (rotation,
 scale in [0.5, 3], translation), its cameras carry ~1-2 deg of rotation noise and a little
 translation noise, and its sparse cloud (surface points seen by the cameras, Gaussian noise,
-5-10 % outliers) is normalised and PCA-aligned from that noisy cloud (DESIGN section 3). The
+5-10 % outliers) is normalised and PCA-aligned from that noisy cloud (docs/design.md section 3). The
 stored sequence frame therefore differs between sequences by axis permutations and flips, as
 real SfM+PCA frames do. The truth (object-to-camera rotations, ``R_seq_obj``, the symmetry class)
 goes to ``gt.json`` only.

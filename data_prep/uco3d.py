@@ -270,7 +270,9 @@ def stratified_groups(
 
 
 def normalisation(points_src: np.ndarray, R_seq_src: np.ndarray | None) -> Any:
-    """The sequence normalisation ``x_seq = scale * R @ (x_src - center)`` (DESIGN section 3).
+    """The sequence normalisation ``x_seq = scale * R @ (x_src - center)``.
+
+    See docs/design.md section 3.
 
     Args:
         points_src: (N, 3) segmented cloud in the source (SfM) frame.

@@ -9,7 +9,7 @@ Usage::
 Every view of every evaluation sample is a single-image query: the crop (mask box plus the
 training crop padding, resized to the network's crop size, K updated) goes through
 :meth:`~lightning_canon.training.module.CanonModule.predict_pose` and the predicted
-``R_cam_cube`` is compared with the ground truth ``R_cam_obj`` (DESIGN section 10).
+``R_cam_cube`` is compared with the ground truth ``R_cam_obj`` (docs/design.md section 10).
 
 The learned frame differs from a dataset's object frame by a fixed rotation per category,
 ``R_gt ~ R_pred @ B_c``. Three protocols are reported, each with the plain geodesic error

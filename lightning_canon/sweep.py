@@ -735,35 +735,6 @@ def _plot(path: Path, results: Sequence[dict[str, Any]]) -> None:
     fig.savefig(path)
 
 
-def _checks(results: Sequence[dict[str, Any]]) -> list[str]:
-    """Issue 6's acceptance lines, computed from the table (val split), where rows exist."""
-
-    def val(row: str, key: str) -> float | None:
-        r = next((x for x in results if x["row"] == row and x["status"] == "ok"), None)
-        v = r["splits"]["val"].get(key) if r else None
-        return v if v is not None and math.isfinite(v) else None
-
-    lines = []
-    full, full_asym = val(FULL, "acc30"), val(FULL, "acc30_asymmetric")
-    if full is not None:
-        verdict = "met" if full >= 0.70 else "NOT met"
-        lines.append(f"- full Acc@30 >= 70%: {_pct(full)} ({verdict})")
-    no_align = val("no_alignment", "acc30_asymmetric")
-    if full_asym is not None and no_align is not None:
-        gap = 100 * (full_asym - no_align)
-        verdict = "met" if gap >= 15 else "NOT met"
-        lines.append(
-            f"- no_alignment >= 15 points below full on asymmetric categories: {gap:.1f} points "
-            f"({verdict})"
-        )
-    k1 = val("k1", "acc30")
-    if full is not None and k1 is not None:
-        gap = 100 * (full - k1)
-        verdict = "met" if gap >= 20 else "NOT met"
-        lines.append(f"- k1 >= 20 points below full (K=4): {gap:.1f} points ({verdict})")
-    return lines
-
-
 def _base_value(settings: SweepSettings, *keys: str) -> Any:
     """A value of the stacked base and overrides, as written (no interpolation), or None."""
     merged: Any = _load_yaml(settings.base)
@@ -827,10 +798,7 @@ def _summary_md(
             f"{_pct(h['acc30'])} | {deg(h['median_deg'])} | {_pct(r.get('frame_agree30'))} | "
             f"{_fmt_duration(r['train_wall_s'] or 0)} | {r.get('steps')} |"
         )
-    checks = _checks(results)
     tail = ["", "![Acc@30 per row](table.png)", ""]
-    if checks:
-        tail += ["Issue 6's acceptance lines, from this table (val split):", "", *checks, ""]
     return "\n".join(head + body + tail)
 
 

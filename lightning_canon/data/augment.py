@@ -1,7 +1,7 @@
 """Training augmentation: photometric (always) and geometric (from a global step on).
 
-DESIGN section 8. Photometric: ColorJitter(0.4, 0.4, 0.2, 0.1) p=0.8, grayscale p=0.2, Gaussian
-blur p=0.4, drawn independently per view, run with kornia on a whole batch of views at once
+docs/design.md section 8. Photometric: ColorJitter(0.4, 0.4, 0.2, 0.1) p=0.8, grayscale p=0.2,
+Gaussian blur p=0.4, drawn independently per view, run with kornia on a whole batch of views at once
 (kornia's per-call overhead dominates on 64 px crops). Geometric, once the global step reaches
 ``start_step``: crop padding U(0.1, 0.25), re-crop p=0.7 to a sub-box of scale U(0.9, 1.0), in-plane
 rotation U(-30, 30) deg p=0.3 (a camera roll: ``R := Rz @ R``, principal point rotated with the
@@ -50,7 +50,7 @@ class SharedStep:
 
 @dataclass
 class GeometricAugmentation:
-    """Geometric augmentation probabilities and ranges (DESIGN section 8).
+    """Geometric augmentation probabilities and ranges (docs/design.md section 8).
 
     Attributes:
         padding_range: crop padding fraction ~ U(lo, hi) per view.
@@ -132,7 +132,8 @@ class PhotometricAugmentation:
     """ColorJitter / grayscale / Gaussian blur, independently per view, on a batch of views.
 
     Args:
-        brightness, contrast, saturation, hue: ColorJitter strengths (DESIGN: 0.4, 0.4, 0.2, 0.1).
+        brightness, contrast, saturation, hue: ColorJitter strengths (docs/design.md section 8:
+            0.4, 0.4, 0.2, 0.1).
         jitter_p: ColorJitter probability (0.8).
         grayscale_p: RandomGrayscale probability (0.2).
         blur_p: RandomGaussianBlur probability (0.4).

@@ -20,10 +20,10 @@ member                 decoded as                   meaning
 ``gt.json``            dict (evaluation only)       :class:`GroundTruth`; never read in training
 =====================  ===========================  ============================================
 
-Conventions (DESIGN section 3): column vectors, OpenCV cameras (+x right, +y down, +z forward),
-``x_cam = R_cam_seq @ x_seq + t_cam_seq``; ``K`` in pixels of the stored image with pixel centres
-at integer + 0.5. The *sequence frame* is the normalised frame: ``x_seq = scale * R_seq_src @
-(x_src - center_src)`` where ``src`` is the frame the reconstruction came in, the robust box
+Conventions (docs/design.md section 3): column vectors, OpenCV cameras (+x right, +y down, +z
+forward), ``x_cam = R_cam_seq @ x_seq + t_cam_seq``; ``K`` in pixels of the stored image with pixel
+centres at integer + 0.5. The *sequence frame* is the normalised frame: ``x_seq = scale * R_seq_src
+@ (x_src - center_src)`` where ``src`` is the frame the reconstruction came in, the robust box
 (10th/90th quantiles) of the object cloud has diagonal 1 and ``R_seq_src`` is the PCA (or the
 dataset's own) alignment. Readers that ablate PCA undo ``R_seq_src`` only.
 
@@ -179,7 +179,7 @@ class GroundTruth:
 
     Attributes:
         R_cam_obj: (V, 3, 3) true object-to-camera rotation of each view
-            (object frame: +y up, +z front; DESIGN section 10).
+            (object frame: +y up, +z front; docs/design.md section 10).
         R_seq_obj: (3, 3) object-to-sequence rotation, ``x_seq = R_seq_obj @ x_obj`` (up to scale
             and translation).
         symmetry: symmetry class of the category (0 continuous, 1 none, 2, 4).

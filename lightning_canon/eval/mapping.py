@@ -4,7 +4,7 @@ With ``R = R_cam_obj`` (``x_cam = R @ x_obj``), a prediction expressed in the le
 the ground truth in the dataset's object frame satisfy
 ``x_cam = R_pred @ x_learned = R_gt @ x_dataset``, so ``x_learned = B @ x_dataset`` with
 ``B = R_pred^T R_gt = R_learned_dataset``: the difference is a right factor,
-``R_gt ~ R_pred @ B`` (DESIGN section 10; the paper writes the same mapping as a left factor
+``R_gt ~ R_pred @ B`` (docs/design.md section 10; the paper writes the same mapping as a left factor
 because it uses the transposed convention). One ``B`` per category is fitted on a dataset's
 training split and applied to its test predictions with :func:`apply_mapping`.
 

@@ -8,8 +8,8 @@ Conventions:
   side: ``R_cam_obj`` and ``R_cam_obj @ R_y(2 pi k / s)`` describe the same observation.
   The paper's Evaluation Protocol writes the group element on the left (``S @ R_pred``); for
   object-to-camera rotations the object-side (right) factor is the one that leaves the object's
-  appearance unchanged (DESIGN section 10), and it is consistent with the continuous case, which
-  compares ``R @ e_y``.
+  appearance unchanged (docs/design.md section 10), and it is consistent with the continuous case,
+  which compares ``R @ e_y``.
 - Symmetry classes: 1 = none, 2 = 180 deg about up, 4 = 90 deg about up, 0 = continuous about up
   (the paper's class "infinity"); for 0 only the up axis is compared:
   ``angle(R_gt @ e_y, R_pred @ e_y)``.

@@ -1,10 +1,10 @@
 """Pure, batched tensor geometry: rotations, cameras, canonical mesh, rasterizer, solvers.
 
-Conventions (DESIGN section 3): column vectors; OpenCV cameras (+x right, +y down, +z forward);
-extrinsics map world to camera, ``x_cam = R_cam_world @ x_world + t_cam_world``; intrinsics in
-pixels of the image the tensor holds, pixel centres at integer + 0.5. An alignment rotation maps
-the sequence frame to the cube frame, ``x_cube = R_cube_seq @ x_seq``, so the aligned camera is
-``R_cam_cube = R_cam_seq @ R_cube_seq.T``.
+Conventions (docs/design.md section 3): column vectors; OpenCV cameras (+x right, +y down, +z
+forward); extrinsics map world to camera, ``x_cam = R_cam_world @ x_world + t_cam_world``;
+intrinsics in pixels of the image the tensor holds, pixel centres at integer + 0.5. An alignment
+rotation maps the sequence frame to the cube frame, ``x_cube = R_cube_seq @ x_seq``, so the aligned
+camera is ``R_cam_cube = R_cam_seq @ R_cube_seq.T``.
 """
 
 from lightning_canon.geometry.cameras import (

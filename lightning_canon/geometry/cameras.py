@@ -1,8 +1,8 @@
 """Pinhole cameras: projection and image-consistent intrinsics/extrinsics updates.
 
-Conventions (DESIGN section 3): OpenCV cameras (+x right, +y down, +z forward), column vectors,
-``x_cam = R_cam_world @ x_world + t_cam_world`` and ``u ~ K @ x_cam``. Pixel coordinates are
-*continuous*: pixel edges lie on integers, so the centre of pixel ``(i, j)`` (column, row) is
+Conventions (docs/design.md section 3): OpenCV cameras (+x right, +y down, +z forward), column
+vectors, ``x_cam = R_cam_world @ x_world + t_cam_world`` and ``u ~ K @ x_cam``. Pixel coordinates
+are *continuous*: pixel edges lie on integers, so the centre of pixel ``(i, j)`` (column, row) is
 ``(i + 0.5, j + 0.5)`` and an image of width ``W`` spans ``[0, W]``.
 
 Every image-space update returns, next to the new camera, the 2x3 *pixel affine* ``A`` that maps

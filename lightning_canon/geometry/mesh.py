@@ -2,7 +2,7 @@
 
 Every mesh this module returns is in the canonical (cube) frame, centred at its bounding-box
 centre and scaled so that its bounding-box diagonal is 1: the cube has side 1/sqrt(3), matching
-the sequence normalisation of DESIGN section 3. Triangles are oriented outward,
+the sequence normalisation of docs/design.md section 3. Triangles are oriented outward,
 ``((v1 - v0) x (v2 - v0)) . centroid > 0`` for the convex built-in meshes.
 
 Example:
@@ -260,8 +260,8 @@ def _check_mesh(vertices: Tensor, faces: Tensor) -> tuple[Tensor, Tensor]:
 def nearest_vertex(points: Tensor, vertices: Tensor) -> Tensor:
     """Index of the vertex whose direction is closest to each point's direction.
 
-    ``label = argmax_m  <x / ||x||, V_m / ||V_m||>`` (DESIGN section 8: the target vertex of a
-    pixel is the one with the highest cosine to the normalised rendered point). A zero point
+    ``label = argmax_m  <x / ||x||, V_m / ||V_m||>`` (docs/design.md section 8: the target vertex
+    of a pixel is the one with the highest cosine to the normalised rendered point). A zero point
     (an empty pixel) has cosine 0 with every vertex and gets index 0; mask it out downstream.
 
     Args:

@@ -1,4 +1,4 @@
-"""Robust PCA frame of a point cloud: the sequence normalisation of DESIGN section 3.
+"""Robust PCA frame of a point cloud: the sequence normalisation of docs/design.md section 3.
 
 A :class:`PCAFrame` is a similarity transform from the input (SfM) frame to the normalised,
 PCA-aligned sequence frame:
@@ -99,7 +99,7 @@ def pca_frame(
     quantiles: tuple[float, float] = (0.1, 0.9),
     weights: Tensor | None = None,
 ) -> PCAFrame:
-    """Robust PCA frame and box normalisation of a point cloud (DESIGN section 3).
+    """Robust PCA frame and box normalisation of a point cloud (docs/design.md section 3).
 
     Steps, per cloud (weights w, zero weight = padding, ignored):
 

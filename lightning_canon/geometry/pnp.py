@@ -1,6 +1,6 @@
 """Perspective-n-Point: a camera pose from 2D-3D correspondences, robust to outliers.
 
-Conventions (DESIGN section 3):
+Conventions (docs/design.md section 3):
 
 - Column vectors, OpenCV camera (+x right, +y down, +z forward). The recovered pose maps the
   points' frame (the canonical mesh frame at inference) to the camera:
@@ -19,7 +19,7 @@ PoseLib (LO-RANSAC with P3P hypotheses, then Levenberg-Marquardt bundle refineme
 Cauchy loss on the inliers) is the primary solver; OpenCV's RANSAC with SQPnP hypotheses plus
 Levenberg-Marquardt refinement is the fallback when PoseLib is not importable or fails. EPnP is
 avoided on purpose: it is unstable on quantised, nearly planar point sets such as argmax
-vertices that all lie on one cube face (DESIGN section 12).
+vertices that all lie on one cube face (docs/design.md section 12).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """A vectorised, z-buffered triangle rasterizer in plain PyTorch (CPU and CUDA).
 
-Conventions (DESIGN section 3): OpenCV camera, ``x_cam = R @ x + t`` with +x right, +y down,
+Conventions (docs/design.md section 3): OpenCV camera, ``x_cam = R @ x + t`` with +x right, +y down,
 +z forward; pixel intrinsics ``K = [[fx, s, cx], [0, fy, cy], [0, 0, 1]]``; pixel (u, v) (column
 u, row v) is sampled at the continuous image point ``p = (u + 0.5, v + 0.5, 1)``.
 

@@ -1,8 +1,8 @@
 """Weighted Wahba / Kabsch rotation fitting and its batched RANSAC variant.
 
 Conventions: column vectors, rotations act as ``dst ≈ R @ src``. For the per-sequence alignment
-(DESIGN section 7) ``src`` holds directions in the sequence (SfM) frame and ``dst`` the matched
-directions in the cube frame, so the estimate is ``R_cube_seq`` with
+(docs/design.md section 7) ``src`` holds directions in the sequence (SfM) frame and ``dst`` the
+matched directions in the cube frame, so the estimate is ``R_cube_seq`` with
 ``x_cube = R_cube_seq @ x_seq``.
 
 Everything here is batched over G independent groups (one group = one sequence, its K views'
@@ -337,7 +337,7 @@ def ransac_wahba(
     """Robust weighted Wahba by RANSAC with local refinement, all groups and hypotheses at once.
 
     Directions are normalised first (``src``, ``dst`` unit vectors; zero-length ones ignored).
-    Algorithm (DESIGN section 7), per group g and with ``c_i(R) = dst_i · R src_i``:
+    Algorithm (docs/design.md section 7), per group g and with ``c_i(R) = dst_i · R src_i``:
 
     1. ``iterations`` hypotheses, each from ``sample_size`` distinct points drawn successively
        with probability proportional to the remaining weight, fit by Wahba with unit weights

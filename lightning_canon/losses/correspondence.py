@@ -1,4 +1,5 @@
-"""Correspondence cross-entropy: pixel -> canonical-mesh vertex classification (DESIGN 8)."""
+"""Correspondence cross-entropy: pixel -> canonical-mesh vertex classification (docs/design.md
+section 8)."""
 
 from __future__ import annotations
 

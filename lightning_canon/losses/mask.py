@@ -1,4 +1,5 @@
-"""Foreground-mask loss: boundary-weighted BCE plus Dice (DESIGN 8, paper appendix "Loss")."""
+"""Foreground-mask loss: boundary-weighted BCE plus Dice (docs/design.md section 8; the paper's
+appendix "Loss")."""
 
 from __future__ import annotations
 

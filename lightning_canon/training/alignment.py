@@ -1,7 +1,8 @@
 """Per-sequence alignment: the rotation from each sequence's SfM frame to the cube frame.
 
-DESIGN section 7. For every visible pixel u of view k of sequence g, the cube rendered under the
-(normalised, PCA-aligned) SfM camera gives a point ``x_seq`` and the network's correspondence
+docs/design.md section 7. For every visible pixel u of view k of sequence g, the cube rendered
+under the (normalised, PCA-aligned) SfM camera gives a point ``x_seq`` and the network's
+correspondence
 distribution ``p = softmax_m(cos_m / tau)`` gives a matched direction in the cube frame:
 
     v       = normalize(x_seq)
@@ -151,7 +152,8 @@ class SequenceAligner:
     calls it inside ``training_step``, between the forward pass and the loss.
 
     Args:
-        strategy: ``"ransac"`` (robust weighted Wahba, DESIGN 7), ``"wahba"`` (one weighted
+        strategy: ``"ransac"`` (robust weighted Wahba, docs/design.md section 7), ``"wahba"`` (one
+        weighted
             Kabsch/SVD solve over all pairs) or ``"none"`` (identity: the PCA frame only).
         iterations: RANSAC hypotheses per sequence.
         sample_size: points per hypothesis.

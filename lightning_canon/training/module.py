@@ -1,6 +1,6 @@
 """CanonModule: the LightningModule that trains pixel -> cube-vertex correspondences.
 
-One training step (DESIGN sections 7 and 8), for a batch of B sequence groups of K views:
+One training step (docs/design.md sections 7 and 8), for a batch of B sequence groups of K views:
 
 1. flatten the B*K crops, run the network: cosine logits (B*K, M, h, w) and mask logits;
 2. render the canonical mesh under the SfM cameras at feature resolution (``K`` scaled to

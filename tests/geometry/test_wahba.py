@@ -163,8 +163,8 @@ def test_ransac_recovers_planted_rotation_with_half_outliers():
     res = ransac_wahba(src, dst, w, generator=torch.Generator().manual_seed(0))
     err = geodesic_deg(res.R, R)
     assert res.ok.all()
-    # DESIGN section 7: with local refinement <= 0.3 deg (measured here: max 0.22, median 0.15;
-    # the remaining error is the pull of the ~5% of random outliers inside the 25 deg cone).
+    # docs/design.md section 7: with local refinement <= 0.3 deg (measured here: max 0.22, median
+    # 0.15; the remaining error is the pull of the ~5% of random outliers inside the 25 deg cone).
     assert err.max() < 0.3, err
     assert ((res.inlier_ratio > 0.45) & (res.inlier_ratio < 0.6)).all()
     assert torch.isfinite(res.mean_cosine).all()
@@ -177,7 +177,7 @@ def test_ransac_refinement_improves_on_single_refit_and_converges():
         gen = torch.Generator().manual_seed(1)
         res = ransac_wahba(src, dst, w, refine_steps=steps, generator=gen)
         err[steps], converged[steps] = geodesic_deg(res.R, R), res.converged
-    # measured: single refit median 0.75 deg (DESIGN: 0.4-1.3), refined max 0.19 deg
+    # single refit median 0.75 deg (docs/design.md section 7: 0.4-1.3), refined max 0.19 deg
     assert err[0].median() > 0.4
     assert err[10].max() < 0.3
     assert converged[10].all()

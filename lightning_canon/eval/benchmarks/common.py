@@ -1,7 +1,7 @@
 """The one evaluation record every benchmark adapter produces, and its conversion to a shard sample.
 
 An adapter reads a benchmark in its own on-disk format and yields :class:`EvalRecord` s: one per
-annotated object, in the conventions of DESIGN section 3 — OpenCV camera (+x right, +y down,
+annotated object, in the conventions of docs/design.md section 3 — OpenCV camera (+x right, +y down,
 +z forward), column vectors, ``x_cam = R_gt @ x_obj + t_gt``, ``K`` in pixels of the original
 image with pixel edges on integers (the centre of pixel ``(i, j)`` is ``(i + 0.5, j + 0.5)``).
 The object frame is the benchmark's own; the per-category convention mapping of
