@@ -25,9 +25,141 @@ import time
 from collections.abc import Callable
 
 import torch
+from torch import Tensor
 
 from lightning_canon.geometry.rotations import geodesic_deg, random_rotation
-from lightning_canon.geometry.wahba import ransac_wahba, ransac_wahba_loop
+from lightning_canon.geometry.wahba import (
+    RansacWahbaResult,
+    _check_pairs,
+    _check_ransac_args,
+    _sanitize,
+    ransac_wahba,
+    weighted_wahba,
+)
+
+# The reference: the algorithm of ``ransac_wahba``, one group and one hypothesis at a time, as a
+# research-code-style Python loop. It draws the same uniforms as the batched sampler (one
+# ``torch.rand`` of shape (G, I, S)), so for one seed both pick the same samples and, up to
+# floating-point ties, return the same rotations (tests/geometry/test_wahba.py checks it).
+
+
+def _ransac_one_group_loop(
+    s: Tensor,
+    d: Tensor,
+    w: Tensor,
+    valid: bool,
+    u: Tensor,
+    sample_size: int,
+    cos_thr: float,
+    refine_steps: int,
+) -> tuple[Tensor, Tensor, bool, Tensor, Tensor, bool]:
+    """Reference RANSAC for one group: s, d (N, 3) unit, w (N,), u (I, S) uniforms."""
+    N = s.shape[0]
+    eye = torch.eye(3, dtype=s.dtype, device=s.device)
+    total = w.sum()
+
+    def fit(ww: Tensor, idx: Tensor | None = None) -> tuple[Tensor, bool]:
+        ss, dd = (s, d) if idx is None else (s[idx], d[idx])
+        res = weighted_wahba(ss[None], dd[None], ww[None])
+        return res.R[0], bool(res.ok[0]) and valid
+
+    def cosines(R: Tensor) -> Tensor:
+        return ((s @ R.T) * d).sum(-1)
+
+    def refit(R: Tensor) -> tuple[Tensor, bool, Tensor]:
+        inl = (cosines(R) > cos_thr) & (w > 0)
+        R_new, ok_new = fit(torch.where(inl, w, torch.zeros_like(w)))
+        return R_new, ok_new and int(inl.sum()) >= sample_size, inl
+
+    R_global, global_ok = fit(w)
+    cum = w.double().cumsum(0)
+    best_score, R_best = -math.inf, None
+    for i in range(u.shape[0]):
+        holes: list[tuple[float, float]] = []
+        idx = []
+        for k in range(sample_size):
+            x = float(u[i, k]) * (float(cum[-1]) - sum(h[1] for h in holes))
+            for start, width in sorted(holes):
+                if x >= start:
+                    x += width
+            x_t = torch.tensor([x], dtype=cum.dtype, device=cum.device)
+            j = min(int(torch.searchsorted(cum, x_t, right=True)), N - 1)
+            wj = float(w[j])
+            holes.append((float(cum[j]) - wj, wj))
+            idx.append(j)
+        idx_t = torch.tensor(idx, device=s.device)
+        R_i, ok_i = fit((w[idx_t] > 0).to(w.dtype), idx_t)
+        if not ok_i:
+            continue
+        c = cosines(R_i)
+        score = float((w * (c > cos_thr)).sum()) + 1e-3 * float((w * c).sum() / total)
+        if score > best_score:
+            best_score, R_best = score, R_i
+
+    R, any_ok, fitted = R_global, global_ok, False
+    fit_set = torch.zeros_like(w, dtype=torch.bool)
+    if R_best is not None:
+        R_fit, fit_ok, fit_set = refit(R_best)
+        if fit_ok:
+            R, any_ok, fitted = R_fit, True, True
+    for _ in range(refine_steps):
+        R_new, ok_new, new_set = refit(R)
+        if ok_new:
+            R, fit_set, fitted = R_new, new_set, True
+    ok = valid and int((w > 0).sum()) >= sample_size and any_ok
+    if not ok:
+        R = R_global if global_ok else eye
+    c = cosines(R)
+    inl = (c > cos_thr) & (w > 0)
+    denom = total.clamp_min(torch.finfo(w.dtype).tiny)
+    converged = ok and fitted and bool((inl == fit_set).all())
+    return R, (w * inl).sum() / denom, ok, inl, (w * c).sum() / denom, converged
+
+
+def ransac_wahba_loop(
+    src: Tensor,
+    dst: Tensor,
+    weights: Tensor,
+    iterations: int = 100,
+    sample_size: int = 4,
+    inlier_deg: float = 25.0,
+    refine_steps: int = 3,
+    generator: torch.Generator | None = None,
+) -> RansacWahbaResult:
+    """Reference loop version of :func:`ransac_wahba` (slow; host syncs; same maths).
+
+    Args and Returns: as :func:`ransac_wahba`.
+    """
+    _check_pairs(src, dst, weights)
+    _check_ransac_args(iterations, sample_size, inlier_deg, refine_steps)
+    G = src.shape[0]
+    cos_thr = math.cos(math.radians(inlier_deg))
+    src, dst, w_all, valid_all = _sanitize(src, dst, weights)
+    u_all = torch.rand(
+        (G, iterations, sample_size), generator=generator, device=src.device, dtype=torch.float64
+    )
+    tiny = torch.finfo(src.dtype).tiny
+    outs = []
+    for g in range(G):
+        ns, nd = src[g].norm(dim=-1), dst[g].norm(dim=-1)
+        w = torch.where((ns > tiny) & (nd > tiny), w_all[g], torch.zeros_like(w_all[g]))
+        s = src[g] / ns.clamp_min(tiny)[:, None]
+        d = dst[g] / nd.clamp_min(tiny)[:, None]
+        outs.append(
+            _ransac_one_group_loop(
+                s, d, w, bool(valid_all[g]), u_all[g], sample_size, cos_thr, refine_steps
+            )
+        )
+    R, ratio, ok, inl, mean_cos, conv = zip(*outs, strict=True)
+    dev = src.device
+    return RansacWahbaResult(
+        R=torch.stack(R),
+        inlier_ratio=torch.stack(ratio),
+        ok=torch.tensor(ok, device=dev),
+        inliers=torch.stack(inl),
+        mean_cosine=torch.stack(mean_cos),
+        converged=torch.tensor(conv, device=dev),
+    )
 
 
 def make_alignment_problem(

@@ -8,13 +8,9 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
+from benchmarks.bench_wahba import ransac_wahba_loop
 from lightning_canon.geometry.rotations import geodesic_deg, random_rotation
-from lightning_canon.geometry.wahba import (
-    _sample_by_weight,
-    ransac_wahba,
-    ransac_wahba_loop,
-    weighted_wahba,
-)
+from lightning_canon.geometry.wahba import _sample_by_weight, ransac_wahba, weighted_wahba
 
 
 def _unit(x: torch.Tensor) -> torch.Tensor:
