@@ -113,7 +113,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         shards = args.shards
         if shards is None:
-            from data_prep.synthetic import generate_dataset
+            from lightning_canon.data.synthetic import generate_dataset
 
             generate_dataset(tmp, sequences=48, frames_per_sequence=8, image_size=args.image_size,
                              seed=0, workers=2, progress=False)  # fmt: skip

@@ -49,9 +49,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from data_prep._cli import MAX_IMAGE_SIDE, OneLineParser
-from data_prep.shards import ShardWriter, check_prefix
+from data_prep._cli import OneLineParser
 from lightning_canon.data import schema
+from lightning_canon.data.shards import MAX_IMAGE_SIDE, ShardWriter, check_prefix
 from lightning_canon.eval.benchmarks import BENCHMARKS, EntryFault, get_adapter, record_to_group
 from lightning_canon.eval.symmetry import load_symmetry_table
 

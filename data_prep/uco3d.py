@@ -76,7 +76,7 @@ from typing import Any
 
 import numpy as np
 
-from data_prep._cli import MAX_IMAGE_SIDE, OneLineParser, out_folder_problem
+from data_prep._cli import OneLineParser
 from data_prep.storage import PARTIAL, Store, is_url
 from data_prep.uco3d_format import (
     MetadataError,
@@ -95,6 +95,7 @@ from data_prep.uco3d_format import (
     undistortion_maps,
 )
 from lightning_canon.data import schema
+from lightning_canon.data.shards import MAX_IMAGE_SIDE, out_folder_problem
 
 __all__ = [
     "ConversionError",

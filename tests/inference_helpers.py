@@ -107,7 +107,7 @@ def make_checkpoint(folder: Path, seed: int = 0, cli_style: bool = True, **tweak
 
 def make_shards(folder: Path, sequences: int = 12, frames: int = 2, size: int = 48) -> Path:
     """A tiny synthetic world: ``folder/{train,val,heldout}-*.tar`` with ground truth."""
-    from data_prep.synthetic import generate_dataset
+    from lightning_canon.data.synthetic import generate_dataset
 
     generate_dataset(
         out_dir=folder,

@@ -12,7 +12,7 @@ from benchmarks.__main__ import format_table, main, run_all
 
 @pytest.fixture(scope="module")
 def tiny_shards(tmp_path_factory) -> str:
-    from data_prep.synthetic import generate_dataset
+    from lightning_canon.data.synthetic import generate_dataset
 
     out = tmp_path_factory.mktemp("shards")
     generate_dataset(out, sequences=6, frames_per_sequence=4, image_size=64, seed=0,

@@ -322,7 +322,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
             rank_zero_warn(f"{out_dir} was generated with other arguments: regenerating it")
             complete = False
         if not complete:
-            from data_prep.synthetic import generate_dataset  # only the demo path needs it
+            from lightning_canon.data.synthetic import generate_dataset  # the demo path only
 
             generate_dataset(**self.synthetic)
 

@@ -201,7 +201,9 @@ def test_prepare_data_generates_synthetic_when_missing(tmp_path, monkeypatch):
         return {}
 
     monkeypatch.setitem(
-        sys.modules, "data_prep.synthetic", types.SimpleNamespace(generate_dataset=generate_dataset)
+        sys.modules,
+        "lightning_canon.data.synthetic",
+        types.SimpleNamespace(generate_dataset=generate_dataset),
     )
     out = tmp_path / "synth"
     dm = SequenceGroupDataModule(

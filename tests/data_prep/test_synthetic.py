@@ -7,10 +7,10 @@ import pytest
 import webdataset as wds
 from scipy.spatial import cKDTree
 
-from data_prep import procedural
-from data_prep.shards import ShardWriter, contact_sheet, read_shard
-from data_prep.synthetic import SPLITS, generate_dataset, main, plan_sequences
-from lightning_canon.data import schema
+from data_prep.synthetic import main
+from lightning_canon.data import procedural, schema
+from lightning_canon.data.shards import ShardWriter, contact_sheet, read_shard
+from lightning_canon.data.synthetic import SPLITS, generate_dataset, plan_sequences
 
 TINY = dict(
     sequences=12, frames_per_sequence=4, image_size=48, seed=3, shard_size=4, progress=False

@@ -21,7 +21,6 @@ import cv2
 import numpy as np
 import pytest
 
-from data_prep.shards import read_shard
 from data_prep.uco3d import (
     MANIFEST,
     PARTS,
@@ -51,6 +50,7 @@ from data_prep.uco3d_format import (
     write_ply_points,
 )
 from lightning_canon.data import schema
+from lightning_canon.data.shards import read_shard
 
 EVIL = "../../evil"
 SIZE = 128

@@ -12,8 +12,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from data_prep.benchmarks import main as convert_main
-from data_prep.shards import read_shard
 from lightning_canon.data import schema
+from lightning_canon.data.shards import read_shard
 from lightning_canon.eval.benchmarks import BENCHMARKS, EntryFault, EvalRecord, get_adapter
 from lightning_canon.eval.benchmarks.common import record_to_group
 from lightning_canon.eval.benchmarks.omni6dpose import quaternion_wxyz_to_matrix, read_exr_channel

@@ -13,8 +13,8 @@ import pytest
 import torch
 
 from data_prep.benchmarks import main as convert_main
-from data_prep.shards import read_shard
 from lightning_canon.data import schema
+from lightning_canon.data.shards import read_shard
 from lightning_canon.eval.benchmarks import EntryFault, record_to_group
 from lightning_canon.eval.benchmarks.objectron_oa2 import (
     OA2_TO_OPENCV,

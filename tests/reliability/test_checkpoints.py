@@ -144,7 +144,7 @@ def _tiny_run_config(root: Path, data: Path, max_steps: int) -> dict:
 
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
-    from data_prep.synthetic import generate_dataset
+    from lightning_canon.data.synthetic import generate_dataset
 
     out = tmp_path_factory.mktemp("kill_data")
     generate_dataset(out, sequences=6, frames_per_sequence=3, image_size=32, seed=0, progress=False)

@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 
 from data_prep import benchmarks, synthetic
-from data_prep.shards import ShardWriter
 from lightning_canon.data.datamodule import SequenceGroupDataModule
+from lightning_canon.data.shards import ShardWriter
 
 REPO = Path(__file__).resolve().parents[2]
 ARGS = dict(sequences=14, frames_per_sequence=2, image_size=32, seed=5, shard_size=2)

@@ -22,7 +22,7 @@ from pathlib import Path
 import pytest
 
 from data_prep import benchmarks, synthetic
-from data_prep.shards import ShardWriter
+from lightning_canon.data.shards import ShardWriter
 
 REPO = Path(__file__).resolve().parents[2]
 SYNTH = dict(sequences=6, frames_per_sequence=2, image_size=16, seed=3, shard_size=1)

@@ -23,10 +23,8 @@ import pytest
 import torch
 from test_pipeline import make_toy_group, write_shards
 
-from data_prep import synthetic
-from data_prep.shards import read_shard
 from lightning_canon import evaluate as ev
-from lightning_canon.data import schema
+from lightning_canon.data import schema, synthetic
 from lightning_canon.data.augment import SharedStep
 from lightning_canon.data.datamodule import SequenceGroupDataModule, TrainTransform
 from lightning_canon.data.manifest import ManifestError, ManifestWarning, check_shards
@@ -36,6 +34,7 @@ from lightning_canon.data.pipeline import (
     SkipCounter,
     expand_shards,
 )
+from lightning_canon.data.shards import read_shard
 
 REPO = Path(__file__).resolve().parents[2]
 FRAMES = 2

@@ -17,6 +17,7 @@ import io
 import os
 import re
 import tarfile
+import tempfile
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from types import TracebackType
@@ -26,10 +27,37 @@ import numpy as np
 
 from lightning_canon.data import schema
 
-__all__ = ["ShardWriter", "check_prefix", "contact_sheet", "read_shard"]
+__all__ = [
+    "MAX_IMAGE_SIDE",
+    "ShardWriter",
+    "check_prefix",
+    "contact_sheet",
+    "out_folder_problem",
+    "read_shard",
+]
+
+MAX_IMAGE_SIDE = 4096  # stored crops larger than this are a typo, not a dataset
 
 _PARTIAL_SUFFIX = ".partial"
 _PREFIX_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*")
+
+
+def out_folder_problem(out: str | os.PathLike) -> str | None:
+    """Why ``out`` cannot be made a writable folder (``None`` when it can); nothing is created.
+
+    The nearest existing folder on the way to ``out`` must be a folder in which a temporary
+    file can be made (at once removed).
+    """
+    out = Path(out)
+    existing = next((p for p in (out, *out.parents) if p.exists()), Path.cwd())
+    if not existing.is_dir():
+        return f"--out {out}: {existing} exists and is not a folder"
+    try:
+        with tempfile.TemporaryFile(dir=existing):
+            pass
+    except OSError as exn:
+        return f"--out {out}: {existing} is not writable ({exn.strerror or type(exn).__name__})"
+    return None
 
 
 def check_prefix(prefix: str) -> None:
