@@ -50,7 +50,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import io
 import json
 import math
 import multiprocessing
@@ -58,7 +57,6 @@ import os
 import queue
 import re
 import sys
-import tarfile
 import tempfile
 import time
 from collections import Counter
@@ -95,7 +93,7 @@ from data_prep.uco3d_format import (
     undistortion_maps,
 )
 from lightning_canon.data import schema
-from lightning_canon.data.shards import MAX_IMAGE_SIDE, out_folder_problem
+from lightning_canon.data.shards import MAX_IMAGE_SIDE, out_folder_problem, write_tar
 
 __all__ = [
     "ConversionError",
@@ -537,24 +535,9 @@ def convert_sequence(
 
 def _write_tar(store: Store, name: str, samples: Sequence[dict[str, Any]]) -> tuple[int, str]:
     """Write encoded samples as ``name`` (staged, then renamed or uploaded); return (bytes,
-    sha256).
-
-    Members are ``{key}.{member}`` with fixed metadata (USTAR, mtime 0, uid/gid 0, mode 0644),
-    the conventions of :mod:`data_prep.shards`, so equal samples give equal bytes.
-    """
+    sha256). The bytes are those of :func:`lightning_canon.data.shards.write_tar`."""
     staged = store.staging_path(name)
-    with tarfile.open(staged, "w", format=tarfile.USTAR_FORMAT) as tar:
-        for sample in samples:
-            key = sample["__key__"]
-            for member, data in sample.items():
-                if member.startswith("__"):
-                    continue
-                schema.check_member_safe(member)
-                info = tarfile.TarInfo(f"{key}.{member}")
-                info.size = len(data)
-                info.mtime, info.mode, info.uid, info.gid = 0, 0o644, 0, 0
-                info.uname = info.gname = ""
-                tar.addfile(info, io.BytesIO(data))
+    write_tar(staged, samples)
     digest = hashlib.sha256()
     with open(staged, "rb") as f:
         while chunk := f.read(1 << 22):

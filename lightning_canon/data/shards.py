@@ -18,7 +18,7 @@ import os
 import re
 import tarfile
 import tempfile
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -34,6 +34,7 @@ __all__ = [
     "contact_sheet",
     "out_folder_problem",
     "read_shard",
+    "write_tar",
 ]
 
 MAX_IMAGE_SIDE = 4096  # stored crops larger than this are a typo, not a dataset
@@ -67,6 +68,42 @@ def check_prefix(prefix: str) -> None:
         raise ValueError(f"shard prefix must match [A-Za-z0-9][A-Za-z0-9_-]*, got {prefix!r}")
 
 
+def _check_key(sample: Mapping[str, Any]) -> None:
+    key = str(sample["__key__"])
+    if "." in key or "/" in key:
+        raise ValueError(f"sample key must not contain '.' or '/': {key!r}")
+
+
+def _open_tar(path: Path) -> tarfile.TarFile:
+    return tarfile.open(path, "w", format=tarfile.USTAR_FORMAT)
+
+
+def _add_sample(tar: tarfile.TarFile, sample: Mapping[str, Any]) -> None:
+    """Members ``{key}.{member}`` with fixed metadata (USTAR, mtime 0, uid/gid 0, mode 0644)."""
+    key = str(sample["__key__"])
+    for name, data in sample.items():
+        if name.startswith("__"):
+            continue
+        schema.check_member_safe(name)
+        info = tarfile.TarInfo(f"{key}.{name}")
+        info.size = len(data)
+        info.mtime, info.mode, info.uid, info.gid = 0, 0o644, 0, 0
+        info.uname = info.gname = ""
+        tar.addfile(info, io.BytesIO(data))
+
+
+def write_tar(path: str | os.PathLike, samples: Iterable[Mapping[str, Any]]) -> None:
+    """Write ``samples`` as one tar at ``path`` (no rename, no folder bookkeeping).
+
+    The bytes are those :class:`ShardWriter` writes for the same samples; for writers that
+    stage and publish a shard themselves (e.g. to a URL store).
+    """
+    with _open_tar(Path(path)) as tar:
+        for sample in samples:
+            _check_key(sample)
+            _add_sample(tar, sample)
+
+
 class ShardWriter:
     """Writes samples into ``out_dir/{prefix}-{index:06d}.tar``, at most ``max_samples`` each.
 
@@ -98,23 +135,13 @@ class ShardWriter:
 
     def write(self, sample: Mapping[str, Any]) -> None:
         """Append one sample: ``__key__`` plus member name -> bytes."""
-        key = str(sample["__key__"])
-        if "." in key or "/" in key:
-            raise ValueError(f"sample key must not contain '.' or '/': {key!r}")
+        _check_key(sample)
         if self._tar is None or self._count >= self.max_samples:
             self._finish_shard()
             self._partial = self.out_dir / (self.shard_name(len(self.shards)) + _PARTIAL_SUFFIX)
-            self._tar = tarfile.open(self._partial, "w", format=tarfile.USTAR_FORMAT)
+            self._tar = _open_tar(self._partial)
             self._count = 0
-        for name, data in sample.items():
-            if name.startswith("__"):
-                continue
-            schema.check_member_safe(name)
-            info = tarfile.TarInfo(f"{key}.{name}")
-            info.size = len(data)
-            info.mtime, info.mode, info.uid, info.gid = 0, 0o644, 0, 0
-            info.uname = info.gname = ""
-            self._tar.addfile(info, io.BytesIO(data))
+        _add_sample(self._tar, sample)
         self._count += 1
 
     def _finish_shard(self) -> None:
