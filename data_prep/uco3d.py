@@ -341,6 +341,7 @@ def crop_view(
     import cv2
     import torch
 
+    from lightning_canon.data.crops import square_box
     from lightning_canon.geometry.cameras import crop_resize_camera, resize_camera
 
     H, W = mask_prob.shape
@@ -353,9 +354,9 @@ def crop_view(
     outline = (centres[:, None, :] + corners).reshape(-1, 2)  # pixel corners of the boundary
     und = undistort_pixels(outline, K, D)
     (x0, y0), (x1, y1) = und.min(0), und.max(0)
-    side = max(x1 - x0, y1 - y0) * (1.0 + 2.0 * margin)
-    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
-    box = torch.tensor([cx - side / 2, cy - side / 2, cx + side / 2, cy + side / 2])
+    square = square_box(np.array([x0, y0, x1, y1]), margin)
+    side = square[2] - square[0]
+    box = torch.from_numpy(square)
     K_t = torch.from_numpy(np.asarray(K, np.float64))
 
     # Downsampling crops are resampled at 2 S and area-averaged to S (no aliasing); crops with

@@ -33,7 +33,9 @@ __all__ = [
     "pad_box",
     "recrop_box",
     "resample_points",
+    "square_box",
     "stratified_view_indices",
+    "warp_view",
 ]
 
 GREY = 128
@@ -95,7 +97,8 @@ def mask_box(mask: np.ndarray, threshold: int = 127) -> np.ndarray:
     """Tight box of ``mask > threshold`` in continuous coordinates (pixel edges on integers).
 
     Args:
-        mask: (H, W) uint8.
+        mask: (H, W) uint8 (or bool with ``threshold=0``).
+        threshold: pixels above it are the object.
 
     Returns:
         (4,) float64 ``(x0, y0, x1, y1)``: covered columns ``x0 .. x1 - 1``; the whole image when
@@ -115,6 +118,14 @@ def pad_box(box: np.ndarray, padding: np.ndarray | float) -> np.ndarray:
     side = np.maximum(box[..., 2] - box[..., 0], box[..., 3] - box[..., 1])
     p = (np.asarray(padding, dtype=np.float64) * side)[..., None]
     return box + np.concatenate([-p, -p, p, p], axis=-1)
+
+
+def square_box(box: np.ndarray, padding: float) -> np.ndarray:
+    """Square box centred on ``box``, side ``(1 + 2 padding) * max(w, h)``: (4,) -> (4,)."""
+    box = np.asarray(box, dtype=np.float64)
+    side = max(box[2] - box[0], box[3] - box[1]) * (1.0 + 2.0 * padding)
+    cx, cy = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
+    return np.array([cx - side / 2, cy - side / 2, cx + side / 2, cy + side / 2])
 
 
 def recrop_box(box: np.ndarray, recrop: np.ndarray) -> np.ndarray:
@@ -171,6 +182,37 @@ def _fill_colour(rgb: np.ndarray, valid: np.ndarray, fill: str) -> tuple[int, in
         mean = px.mean(axis=0) if px.size else np.full(3, GREY)
         return tuple(int(round(c)) for c in mean)
     raise ValueError(f"fill must be 'grey' or 'mean', got {fill!r}")
+
+
+def warp_view(
+    rgb: np.ndarray,
+    mask: np.ndarray,
+    valid: np.ndarray,
+    M: np.ndarray,
+    size: int,
+    fill: tuple[int, int, int] = (GREY, GREY, GREY),
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Warp one view into an ``S x S`` crop: ``crop(u) = view(M^-1 u)``, bilinear.
+
+    Args:
+        rgb: uint8 (H, W, 3).
+        mask: uint8 (H, W) object mask (0..255).
+        valid: uint8 (H, W) 0/255 map of pixels that hold image content.
+        M: (2, 3) ``cv2.warpAffine`` matrix (from
+            :func:`~lightning_canon.geometry.cameras.affine_to_cv2`).
+        size: S.
+        fill: colour of the RGB border (outside the view).
+
+    Returns:
+        ``(rgb uint8 (S, S, 3), mask uint8 (S, S), valid bool (S, S))``: mask and valid are 0
+        outside the view; a crop pixel is valid where the bilinear mix of ``valid`` exceeds 127,
+        so pixels interpolated mostly from outside the view or from invalid pixels are invalid.
+    """
+    warp = dict(flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    rgb_crop = cv2.warpAffine(rgb, M, (size, size), borderValue=fill, **warp)
+    mask_crop = cv2.warpAffine(mask, M, (size, size), borderValue=0, **warp)
+    valid_crop = cv2.warpAffine(valid, M, (size, size), borderValue=0, **warp) > 127
+    return rgb_crop, mask_crop, valid_crop
 
 
 def crop_group(
@@ -239,34 +281,8 @@ def crop_group(
     for i, v in enumerate(views):
         rgb_v, valid_v = group.rgb[v], group.valid[v]
         colour = _fill_colour(rgb_v, valid_v, fill)
-        rgb_out[i] = cv2.warpAffine(
-            rgb_v,
-            M[i],
-            (S, S),
-            flags=cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_CONSTANT,
-            borderValue=colour,
-        )
-        mask_out[i] = cv2.warpAffine(
-            group.mask[v],
-            M[i],
-            (S, S),
-            flags=cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_CONSTANT,
-            borderValue=0,
-        ) / np.float32(255)
-        # Pixels interpolated mostly from outside the image or from invalid pixels are invalid.
-        valid_out[i] = (
-            cv2.warpAffine(
-                valid_v,
-                M[i],
-                (S, S),
-                flags=cv2.INTER_LINEAR,
-                borderMode=cv2.BORDER_CONSTANT,
-                borderValue=0,
-            )
-            > 127
-        )
+        rgb_out[i], mask_v, valid_out[i] = warp_view(rgb_v, group.mask[v], valid_v, M[i], S, colour)
+        mask_out[i] = mask_v / np.float32(255)
         for box, colour_occ in zip(params.occluders[i], params.occluder_rgb[i], strict=True):
             x0, y0, x1, y1 = np.clip(np.round(box), 0, S).astype(int)
             if x1 > x0 and y1 > y0:

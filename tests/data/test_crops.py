@@ -16,9 +16,11 @@ from lightning_canon.data.crops import (
     pad_box,
     recrop_box,
     resample_points,
+    square_box,
     stratified_view_indices,
+    warp_view,
 )
-from lightning_canon.geometry.cameras import project
+from lightning_canon.geometry.cameras import affine_to_cv2, crop_resize_camera, project
 from lightning_canon.geometry.rotations import rotation_y
 
 sys.path.insert(0, str(Path(__file__).parent))  # pytest's importlib mode: reach the shard helpers
@@ -63,6 +65,48 @@ def test_boxes():
         3,
     )
     assert resample_points(np.zeros((0, 3), np.float32), 4).shape == (4, 3)
+
+
+def test_mask_box_threshold_and_empty_mask():
+    mask = np.zeros((10, 12), np.uint8)
+    mask[2:5, 3:9] = 100  # below the default threshold of a 0..255 mask
+    np.testing.assert_array_equal(mask_box(mask), [0, 0, 12, 10])  # nothing above 127: whole image
+    np.testing.assert_array_equal(mask_box(mask, threshold=0), [3, 2, 9, 5])
+    np.testing.assert_array_equal(mask_box(mask > 0, threshold=0), [3, 2, 9, 5])  # bool masks
+
+
+def test_square_box_is_the_padded_box_the_crop_camera_squares():
+    """The benchmarks' square box and the training crop's padded box give one crop camera."""
+    rng = np.random.default_rng(0)
+    K = torch.tensor([[90.0, 0, 40], [0, 90.0, 30], [0, 0, 1]], dtype=torch.float64)
+    for _ in range(20):
+        x0, y0, w, h = rng.uniform(-20, 60), rng.uniform(-20, 60), *rng.uniform(1, 80, 2)
+        box, padding = np.array([x0, y0, x0 + w, y0 + h]), rng.uniform(0, 0.4)
+        square = square_box(box, padding)
+        side = max(w, h) * (1 + 2 * padding)
+        np.testing.assert_allclose(square[2:] - square[:2], [side, side], rtol=1e-12)
+        np.testing.assert_allclose((square[2:] + square[:2]) / 2, (box[2:] + box[:2]) / 2)
+        a = crop_resize_camera(K, torch.from_numpy(square), 32).K
+        b = crop_resize_camera(K, torch.from_numpy(pad_box(box, padding)), 32).K
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-9)
+
+
+def test_warp_view_fill_and_validity():
+    rgb = np.full((20, 30, 3), 200, np.uint8)
+    mask = np.zeros((20, 30), np.uint8)
+    mask[5:15, 10:20] = 255
+    valid = np.full((20, 30), 255, np.uint8)
+    valid[:, :3] = 0  # e.g. an undistortion border
+    K = torch.eye(3, dtype=torch.float64)
+    A = crop_resize_camera(K, torch.tensor([-10.0, -10.0, 30.0, 30.0], dtype=torch.float64), 40).A
+    out_rgb, out_mask, out_valid = warp_view(
+        rgb, mask, valid, affine_to_cv2(A).numpy(), 40, (1, 2, 3)
+    )
+    assert out_rgb.shape == (40, 40, 3) and out_mask.dtype == np.uint8 and out_valid.dtype == bool
+    np.testing.assert_array_equal(out_rgb[0, 0], [1, 2, 3])  # outside the view: the fill colour
+    assert not out_valid[:10].any() and not out_valid[:, 10:13].any()  # outside / invalid
+    assert out_valid[10:30, 14:40].all()
+    np.testing.assert_array_equal(out_mask[15:25, 20:30], 255)
 
 
 def test_deterministic_crop_is_consistent_and_shaped():

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from lightning_canon.data import schema
+from lightning_canon.data import crops, schema
 
 __all__ = [
     "BORDER_FILL",
@@ -33,8 +33,6 @@ __all__ = [
     "EntryFault",
     "EvalRecord",
     "box_corners",
-    "box_from_mask",
-    "crop_box",
     "flip_opengl_to_opencv",
     "kabsch",
     "read_rgb",
@@ -43,7 +41,7 @@ __all__ = [
 ]
 
 CROP_PADDING = 0.1
-BORDER_FILL = 128  # grey, as lightning_canon.data.crops fills its borders
+BORDER_FILL = crops.GREY
 DEFAULT_SIZE = 256
 # Diagonal OpenGL -> OpenCV camera flip: OpenGL/ARKit cameras look down -z with +y up.
 GL_TO_CV = np.diag([1.0, -1.0, -1.0])
@@ -135,19 +133,6 @@ def sanitize_key(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9_-]+", "_", text).strip("_") or "sample"
 
 
-def box_from_mask(mask: np.ndarray) -> np.ndarray:
-    """Tight continuous box ``(x0, y0, x1, y1)`` of the nonzero pixels of ``mask``.
-
-    Raises:
-        EntryFault: ``empty_mask`` when no pixel is set.
-    """
-    rows = np.flatnonzero(mask.any(axis=1))
-    cols = np.flatnonzero(mask.any(axis=0))
-    if rows.size == 0:
-        raise EntryFault("empty_mask", "the object mask has no pixel")
-    return np.array([cols[0], rows[0], cols[-1] + 1, rows[-1] + 1], dtype=np.float64)
-
-
 def box_corners(size: np.ndarray | float, center: np.ndarray | None = None) -> np.ndarray:
     """The 8 corners ``center + (+-sx/2, +-sy/2, +-sz/2)`` of an axis-aligned box: (8, 3)."""
     size = np.broadcast_to(np.asarray(size, dtype=np.float64), (3,))
@@ -180,14 +165,6 @@ def kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return R, dst_c - R @ src_c
 
 
-def crop_box(box: np.ndarray, padding: float = CROP_PADDING) -> np.ndarray:
-    """Square box centred on ``box``, side ``(1 + 2 padding) * max(w, h)``: (4,) -> (4,)."""
-    box = np.asarray(box, dtype=np.float64)
-    side = max(box[2] - box[0], box[3] - box[1]) * (1.0 + 2.0 * padding)
-    cx, cy = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
-    return np.array([cx - side / 2, cy - side / 2, cx + side / 2, cy + side / 2])
-
-
 def _check_record(record: EvalRecord) -> None:
     box = np.asarray(record.box, dtype=np.float64)
     if box.shape != (4,) or not np.all(np.isfinite(box)) or box[2] <= box[0] or box[3] <= box[1]:
@@ -207,11 +184,13 @@ def record_to_group(
 ) -> schema.SequenceGroup:
     """Crop one record into a ``V = 1`` evaluation :class:`~.schema.SequenceGroup`.
 
-    The crop is :func:`crop_box` of the record's box resized to ``size x size`` by the pixel
-    affine ``A`` of :func:`~lightning_canon.geometry.cameras.crop_resize_camera`; the image, mask
-    and valid map are warped with that ``A`` and ``K_crop = [A; 0 0 1] @ K``, so ``project(points,
-    K_crop, R_gt, t_gt) == A(project(points, K, R_gt, t_gt))``. Pixels outside the image are grey
-    and not ``valid``; without a dataset mask the (unpadded) box is filled.
+    The crop is :func:`~lightning_canon.data.crops.square_box` of the record's box resized to
+    ``size x size`` by the pixel affine ``A`` of
+    :func:`~lightning_canon.geometry.cameras.crop_resize_camera`; the image, mask and valid map are
+    warped with that ``A`` (:func:`~lightning_canon.data.crops.warp_view`) and ``K_crop = [A; 0 0
+    1] @ K``, so ``project(points, K_crop, R_gt, t_gt) == A(project(points, K, R_gt, t_gt))``.
+    Pixels outside the image are grey and not ``valid``;
+    without a dataset mask the (unpadded) box is filled.
 
     Args:
         record: the record.
@@ -224,7 +203,6 @@ def record_to_group(
     Raises:
         EntryFault: bad box, rotation or intrinsics, or an unreadable image.
     """
-    import cv2
     import torch
 
     from lightning_canon.geometry import cameras
@@ -243,18 +221,15 @@ def record_to_group(
         c1, r1 = int(np.clip(np.ceil(x1), 0, W)), int(np.clip(np.ceil(y1), 0, H))
         mask[r0:r1, c0:c1] = 255
 
-    square = crop_box(record.box, padding)
+    square = crops.square_box(record.box, padding)
     K_src = torch.from_numpy(np.asarray(record.K, dtype=np.float64))
     update = cameras.crop_resize_camera(K_src, torch.from_numpy(square), int(size))
     M = cameras.affine_to_cv2(update.A).numpy()  # (2, 3)
-    S = int(size)
-    warp = dict(flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-    rgb_crop = cv2.warpAffine(rgb, M, (S, S), borderValue=(BORDER_FILL,) * 3, **warp)
-    mask_crop = cv2.warpAffine(mask, M, (S, S), borderValue=0, **warp)
     ones = np.full((H, W), 255, np.uint8)
-    valid_crop = cv2.warpAffine(ones, M, (S, S), borderValue=0, **warp)
-    valid_crop = np.where(valid_crop > 127, 255, 0).astype(np.uint8)
+    rgb_crop, mask_crop, valid = crops.warp_view(rgb, mask, ones, M, int(size), (BORDER_FILL,) * 3)
+    valid_crop = np.where(valid, 255, 0).astype(np.uint8)
     mask_crop = np.where(mask_crop > 127, 255, 0).astype(np.uint8) & valid_crop
+    S = int(size)
 
     points = (
         np.zeros((0, 3), np.float32)

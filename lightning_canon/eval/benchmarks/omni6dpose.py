@@ -45,11 +45,11 @@ from typing import Any
 
 import numpy as np
 
+from lightning_canon.data import crops
 from lightning_canon.eval.benchmarks.common import (
     EntryFault,
     EvalRecord,
     box_corners,
-    box_from_mask,
 )
 from lightning_canon.eval.symmetry import normalize_category
 
@@ -322,7 +322,9 @@ class Omni6DPoseAdapter:
                     described["dimensions"], np.float64
                 )
                 mask = mask_ids == mask_id
-                box = box_from_mask(mask)
+                if not mask.any():
+                    raise EntryFault("empty_mask", "the object mask has no pixel")
+                box = crops.mask_box(mask, threshold=0)
                 category = normalize_category(str(info["class_name"]))
             except EntryFault as fault:
                 out.append(fault)

@@ -43,11 +43,11 @@ from typing import Any
 
 import numpy as np
 
+from lightning_canon.data import crops
 from lightning_canon.eval.benchmarks.common import (
     EntryFault,
     EvalRecord,
     box_corners,
-    box_from_mask,
 )
 
 __all__ = [
@@ -191,7 +191,9 @@ class Real275Adapter:
                     raise EntryFault("bad_class", f"instance {inst_id}: class id {class_id}")
                 R, t, s = remove_scale(RTs[k])
                 mask = inst == inst_id
-                box = box_from_mask(mask)
+                if not mask.any():
+                    raise EntryFault("empty_mask", "the object mask has no pixel")
+                box = crops.mask_box(mask, threshold=0)
             except EntryFault as fault:
                 out.append(fault)
                 continue
