@@ -119,6 +119,9 @@ def _look_at(center: np.ndarray, target: np.ndarray, roll: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ R
 
 
+# The world is drawn in numpy float64 and stored bit for bit: the same maths through torch or
+# kornia (lightning_canon.geometry.rotations, kornia.geometry.conversions) rounds differently in
+# the last bit and would change the shards a seed gives.
 def _rodrigues(w: np.ndarray) -> np.ndarray:
     angle = np.linalg.norm(w)
     if angle < 1e-12:

@@ -37,12 +37,9 @@ from lightning_canon.geometry.pnp import (
 )
 from lightning_canon.geometry.rasterize import Raster, rasterize
 from lightning_canon.geometry.rotations import (
-    axis_angle_to_matrix,
     geodesic_deg,
-    matrix_to_axis_angle,
     matrix_to_rotation_6d,
     project_to_so3,
-    quaternion_to_matrix,
     random_rotation,
     rotation_6d_to_matrix,
     rotation_x,
@@ -67,7 +64,6 @@ __all__ = [
     "Raster",
     "WahbaResult",
     "apply_similarity",
-    "axis_angle_to_matrix",
     "build_canonical_mesh",
     "crop_camera",
     "crop_resize_camera",
@@ -76,7 +72,6 @@ __all__ = [
     "geodesic_deg",
     "grid_pixel_centers",
     "load_mesh",
-    "matrix_to_axis_angle",
     "matrix_to_rotation_6d",
     "nearest_vertex",
     "normalize_camera",
@@ -84,7 +79,6 @@ __all__ = [
     "pca_frame",
     "project",
     "project_to_so3",
-    "quaternion_to_matrix",
     "random_rotation",
     "ransac_wahba",
     "rasterize",

@@ -2,7 +2,9 @@
 
 Conventions: rotations are (..., 3, 3) matrices acting on column vectors, ``y = R @ x``.
 Angles are in radians unless a name says ``_deg``. Randomness goes through an explicit
-``generator`` argument; nothing here keeps state.
+``generator`` argument; nothing here keeps state. Quaternion (``(w, x, y, z)``, Hamilton) and
+axis-angle conversions are kornia's (``kornia.geometry.conversions``), which share these
+conventions.
 """
 
 from __future__ import annotations
@@ -10,12 +12,11 @@ from __future__ import annotations
 import math
 
 import torch
+from kornia.geometry.conversions import quaternion_to_rotation_matrix
 from torch import Tensor
 
 __all__ = [
-    "axis_angle_to_matrix",
     "geodesic_deg",
-    "matrix_to_axis_angle",
     "matrix_to_rotation_6d",
     "project_to_so3",
     "random_rotation",
@@ -87,65 +88,7 @@ def random_rotation(
     """
     q = torch.randn(n, 4, generator=generator, dtype=dtype, device=device)
     q = q / q.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(dtype).tiny)
-    return quaternion_to_matrix(q)
-
-
-def quaternion_to_matrix(q: Tensor) -> Tensor:
-    """Unit quaternion (..., 4) in (w, x, y, z) order to rotation matrix (..., 3, 3)."""
-    if q.shape[-1] != 4:
-        raise ValueError(f"q must have shape (..., 4), got {tuple(q.shape)}")
-    q = q / q.norm(dim=-1, keepdim=True)
-    w, x, y, z = q.unbind(-1)
-    rows = [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ]
-    return torch.stack([torch.stack(r, dim=-1) for r in rows], dim=-2)
-
-
-def axis_angle_to_matrix(axis_angle: Tensor) -> Tensor:
-    """Rodrigues' formula: axis-angle vector (..., 3), angle = norm, to (..., 3, 3).
-
-    R = I + sin(a) [k]x + (1 - cos(a)) [k]x^2 with k = v / |v|; exact identity at v = 0.
-    """
-    if axis_angle.shape[-1] != 3:
-        raise ValueError(f"axis_angle must have shape (..., 3), got {tuple(axis_angle.shape)}")
-    angle = axis_angle.norm(dim=-1, keepdim=True)  # (..., 1)
-    small = angle < 1e-8
-    k = axis_angle / torch.where(small, torch.ones_like(angle), angle)
-    kx, ky, kz = k.unbind(-1)
-    zero = torch.zeros_like(kx)
-    skew = torch.stack(
-        [
-            torch.stack([zero, -kz, ky], -1),
-            torch.stack([kz, zero, -kx], -1),
-            torch.stack([-ky, kx, zero], -1),
-        ],
-        dim=-2,
-    )  # (..., 3, 3)
-    s = torch.sin(angle)[..., None]
-    c = torch.cos(angle)[..., None]
-    eye = torch.eye(3, dtype=axis_angle.dtype, device=axis_angle.device).expand_as(skew)
-    R = eye + s * skew + (1 - c) * (skew @ skew)
-    return torch.where(small[..., None], eye, R)
-
-
-def matrix_to_axis_angle(R: Tensor) -> Tensor:
-    """Inverse of :func:`axis_angle_to_matrix`; angle in [0, pi]. (..., 3, 3) -> (..., 3)."""
-    _check_matrix(R)
-    # Quaternion route is stable near 0 and near pi.
-    w = 0.5 * torch.sqrt((1 + R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2]).clamp_min(0))
-    x = 0.5 * torch.sqrt((1 + R[..., 0, 0] - R[..., 1, 1] - R[..., 2, 2]).clamp_min(0))
-    y = 0.5 * torch.sqrt((1 - R[..., 0, 0] + R[..., 1, 1] - R[..., 2, 2]).clamp_min(0))
-    z = 0.5 * torch.sqrt((1 - R[..., 0, 0] - R[..., 1, 1] + R[..., 2, 2]).clamp_min(0))
-    x = torch.copysign(x, R[..., 2, 1] - R[..., 1, 2])
-    y = torch.copysign(y, R[..., 0, 2] - R[..., 2, 0])
-    z = torch.copysign(z, R[..., 1, 0] - R[..., 0, 1])
-    v = torch.stack([x, y, z], dim=-1)
-    sin_half = v.norm(dim=-1, keepdim=True)
-    angle = 2 * torch.atan2(sin_half, w[..., None])
-    return torch.where(sin_half > 1e-12, v / sin_half.clamp_min(1e-12) * angle, 2 * v)
+    return quaternion_to_rotation_matrix(q)
 
 
 def rotation_6d_to_matrix(d6: Tensor) -> Tensor:

@@ -21,8 +21,10 @@ import torch
 from torch import Tensor
 
 __all__ = [
+    "KabschResult",
     "RansacWahbaResult",
     "WahbaResult",
+    "kabsch",
     "ransac_wahba",
     "weighted_wahba",
 ]
@@ -38,6 +40,20 @@ class WahbaResult(NamedTuple):
     """
 
     R: Tensor
+    ok: Tensor
+
+
+class KabschResult(NamedTuple):
+    """Output of :func:`kabsch`.
+
+    Attributes:
+        R: (G, 3, 3) rotations with ``dst ≈ R @ src + t``; identity where ``ok`` is False.
+        t: (G, 3) translations.
+        ok: (G,) bool, as :attr:`WahbaResult.ok` of the centred points.
+    """
+
+    R: Tensor
+    t: Tensor
     ok: Tensor
 
 
@@ -194,6 +210,39 @@ def weighted_wahba(
         src, dst, w, valid = _sanitize(src, dst, weights)
         B = torch.einsum("gn,gni,gnj->gij", w, dst, src)  # (G, 3, 3)
         return _rotation_from_cross_covariance(B, valid, rank_rtol)
+
+
+def kabsch(src: Tensor, dst: Tensor, weights: Tensor | None = None) -> KabschResult:
+    """Weighted rigid fit (Kabsch) per group: ``dst ≈ R @ src + t``, det R = +1.
+
+    Solves ``min_{R, t} sum_i w_gi || dst_gi - (R @ src_gi + t) ||^2``: with the weighted means
+    ``c_src``, ``c_dst``, ``R`` is :func:`weighted_wahba` of the centred points and
+    ``t = c_dst - R @ c_src``.
+
+    Args:
+        src: (G, N, 3) source points.
+        dst: (G, N, 3) target points, same dtype.
+        weights: (G, N) non-negative weights, or None for all ones.
+
+    Returns:
+        KabschResult: R (G, 3, 3), t (G, 3), ok (G,); ``ok`` is False for fewer than three
+        non-collinear points (the rotation is not unique), R is then the identity.
+
+    >>> src = torch.eye(3, dtype=torch.float64)[None]
+    >>> fit = kabsch(src, src + torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64))
+    >>> fit.t[0].tolist(), bool(fit.ok[0])
+    ([1.0, 2.0, 3.0], True)
+    """
+    if weights is None and isinstance(src, Tensor):
+        weights = torch.ones(src.shape[:-1], dtype=src.dtype, device=src.device)
+    _check_pairs(src, dst, weights)
+    w = weights[..., None]  # (G, N, 1)
+    total = w.sum(-2).clamp_min(torch.finfo(src.dtype).tiny)  # (G, 1)
+    c_src = torch.where(w != 0, w * src, 0.0).sum(-2) / total  # (G, 3)
+    c_dst = torch.where(w != 0, w * dst, 0.0).sum(-2) / total
+    res = weighted_wahba(src - c_src[:, None], dst - c_dst[:, None], weights)
+    t = c_dst - (res.R @ c_src[..., None])[..., 0]
+    return KabschResult(R=res.R, t=t, ok=res.ok)
 
 
 def _prepare_directions(src: Tensor, dst: Tensor, weights: Tensor) -> tuple[Tensor, Tensor, Tensor]:

@@ -16,7 +16,7 @@ from lightning_canon.data import schema
 from lightning_canon.data.shards import read_shard
 from lightning_canon.eval.benchmarks import BENCHMARKS, EntryFault, EvalRecord, get_adapter
 from lightning_canon.eval.benchmarks.common import record_to_group
-from lightning_canon.eval.benchmarks.omni6dpose import quaternion_wxyz_to_matrix, read_exr_channel
+from lightning_canon.eval.benchmarks.omni6dpose import read_exr_channel
 from lightning_canon.eval.benchmarks.pascal3d import viewpoint_to_opencv
 from lightning_canon.eval.benchmarks.real275 import remove_scale
 
@@ -158,10 +158,6 @@ def test_real275_scale_removal(fixture_roots) -> None:
 
 
 def test_omni6dpose_quaternion_order(fixture_roots) -> None:
-    rot = Rotation.from_euler("xyz", [30, -50, 80], degrees=True)
-    x, y, z, w = rot.as_quat()
-    assert np.allclose(quaternion_wxyz_to_matrix([w, x, y, z]), rot.as_matrix())
-    assert not np.allclose(quaternion_wxyz_to_matrix([x, y, z, w]), rot.as_matrix(), atol=1e-3)
     root, truths = fixture_roots["omni6dpose"]
     records, _ = _records("omni6dpose", root)
     for key, truth in truths.items():

@@ -6,6 +6,7 @@ import math
 
 import pytest
 import torch
+from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
 from lightning_canon.eval.mapping import (
     apply_category_mappings,
@@ -17,7 +18,6 @@ from lightning_canon.eval.mapping import (
 )
 from lightning_canon.eval.metrics import symmetric_rotation_error_deg
 from lightning_canon.geometry.rotations import (
-    axis_angle_to_matrix,
     geodesic_deg,
     random_rotation,
     rotation_y,
@@ -37,7 +37,7 @@ def _noisy_predictions(
     R_gt = random_rotation(n, generator=g, dtype=torch.float64)
     axis = torch.nn.functional.normalize(torch.randn(n, 3, generator=g, dtype=torch.float64), dim=1)
     angle = torch.randn(n, 1, generator=g, dtype=torch.float64) * math.radians(noise_deg)
-    noise = axis_angle_to_matrix(axis * angle)  # (n, 3, 3)
+    noise = axis_angle_to_rotation_matrix(axis * angle)  # (n, 3, 3)
     if symmetry in (2, 4):
         k = torch.randint(0, symmetry, (n,), generator=g).double()
         S = rotation_y(k * 2 * math.pi / symmetry)

@@ -14,11 +14,11 @@ import math
 
 import pytest
 import torch
+from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
 from lightning_canon import evaluate
 from lightning_canon.eval.mapping import convention_mapping, fit_category_mappings
 from lightning_canon.geometry.rotations import (
-    axis_angle_to_matrix,
     geodesic_deg,
     random_rotation,
     rotation_y,
@@ -61,7 +61,7 @@ def _mixed_category(
     theta = torch.where(sym == 0, theta, torch.zeros_like(theta))
     axis = torch.nn.functional.normalize(torch.randn(n, 3, generator=g, dtype=torch.float64), dim=1)
     angle = torch.randn(n, 1, generator=g, dtype=torch.float64) * math.radians(noise_deg)
-    R_pred = R_gt @ rotation_y(theta) @ axis_angle_to_matrix(axis * angle) @ B.T
+    R_pred = R_gt @ rotation_y(theta) @ axis_angle_to_rotation_matrix(axis * angle) @ B.T
     n_out = int(outlier_frac * n)
     out = torch.randperm(n - 1, generator=g)[:n_out]
     R_pred[out] = random_rotation(n_out, generator=g, dtype=torch.float64)
@@ -116,7 +116,7 @@ def test_mixed_fit_is_exact_without_noise_and_matches_its_cost() -> None:
     g = torch.Generator().manual_seed(8)
     axes = torch.nn.functional.normalize(torch.randn(20, 3, generator=g, dtype=torch.float64))
     for axis in axes:
-        assert cost(B_hat) <= cost(B_hat @ axis_angle_to_matrix(axis * 0.01)) + 1e-12
+        assert cost(B_hat) <= cost(B_hat @ axis_angle_to_rotation_matrix(axis * 0.01)) + 1e-12
 
 
 def test_mixed_discrete_classes_fix_the_symmetric_copy() -> None:

@@ -2,6 +2,11 @@ import math
 
 import pytest
 import torch
+from kornia.geometry.conversions import (
+    axis_angle_to_rotation_matrix,
+    quaternion_to_rotation_matrix,
+    rotation_matrix_to_axis_angle,
+)
 from scipy.spatial.transform import Rotation
 
 from lightning_canon.geometry import rotations as rot
@@ -25,6 +30,7 @@ def test_axis_rotations_match_scipy():
 
 
 def test_axis_angle_round_trip_and_scipy():
+    """kornia's conversions, which the project uses, follow its conventions (column vectors)."""
     g = torch.Generator().manual_seed(1)
     v = torch.randn(100, 3, generator=g, dtype=torch.float64)
     v = (
@@ -33,11 +39,18 @@ def test_axis_angle_round_trip_and_scipy():
         * torch.rand(100, 1, generator=g, dtype=torch.float64)
         * 3.1
     )
-    R = rot.axis_angle_to_matrix(v)
+    R = axis_angle_to_rotation_matrix(v)
     ref = torch.from_numpy(Rotation.from_rotvec(v.numpy()).as_matrix())
     assert torch.allclose(R, ref, atol=1e-12)
-    assert torch.allclose(rot.matrix_to_axis_angle(R), v, atol=1e-9)
-    assert torch.allclose(rot.axis_angle_to_matrix(torch.zeros(3)), torch.eye(3))
+    assert torch.allclose(rotation_matrix_to_axis_angle(R), v, atol=1e-9)
+    assert torch.allclose(axis_angle_to_rotation_matrix(torch.zeros(3)), torch.eye(3))
+
+
+def test_quaternion_order_is_wxyz():
+    r = Rotation.from_euler("xyz", [30, -50, 80], degrees=True)
+    x, y, z, w = r.as_quat()
+    R = quaternion_to_rotation_matrix(torch.tensor([w, x, y, z], dtype=torch.float64))
+    assert torch.allclose(R, torch.from_numpy(r.as_matrix()), atol=1e-12)
 
 
 def test_6d_round_trip():

@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from benchmarks.bench_wahba import ransac_wahba_loop
 from lightning_canon.geometry.rotations import geodesic_deg, random_rotation
-from lightning_canon.geometry.wahba import _sample_by_weight, ransac_wahba, weighted_wahba
+from lightning_canon.geometry.wahba import _sample_by_weight, kabsch, ransac_wahba, weighted_wahba
 
 
 def _unit(x: torch.Tensor) -> torch.Tensor:
@@ -244,3 +244,20 @@ def test_ransac_argument_errors():
         ransac_wahba(src, dst, w, inlier_deg=0.0)
     with pytest.raises(ValueError, match="weights"):
         ransac_wahba(src, dst, w[:, :5])
+
+
+def test_kabsch_recovers_a_rigid_motion_and_ignores_zero_weights():
+    g = torch.Generator().manual_seed(11)
+    R = random_rotation(4, generator=g, dtype=torch.float64)
+    t = torch.randn(4, 3, generator=g, dtype=torch.float64)
+    src = torch.randn(4, 20, 3, generator=g, dtype=torch.float64)
+    dst = src @ R.transpose(1, 2) + t[:, None]
+    w = torch.ones(4, 20, dtype=torch.float64)
+    w[:, 15:] = 0.0
+    dst[:, 15:] = float("nan")  # padding may hold anything where the weight is 0
+    fit = kabsch(src, dst, w)
+    assert fit.ok.all()
+    torch.testing.assert_close(fit.R, R, atol=1e-12, rtol=0)
+    torch.testing.assert_close(fit.t, t, atol=1e-12, rtol=0)
+    line = torch.linspace(0, 1, 5, dtype=torch.float64)[None, :, None] * torch.ones(1, 1, 3)
+    assert not kabsch(line, line.double() + 1).ok.any()  # collinear: rotation not unique

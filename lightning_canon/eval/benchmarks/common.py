@@ -34,7 +34,6 @@ __all__ = [
     "EvalRecord",
     "box_corners",
     "flip_opengl_to_opencv",
-    "kabsch",
     "read_rgb",
     "record_to_group",
     "sanitize_key",
@@ -145,24 +144,6 @@ def flip_opengl_to_opencv(R_gl: np.ndarray, t_gl: np.ndarray) -> tuple[np.ndarra
     """OpenGL-style camera pose (looks down -z, +y up) -> OpenCV: ``R_cv = F @ R_gl``, ``t_cv =
     F @ t_gl`` with ``F = diag(1, -1, -1)`` (a rotation by pi about the camera x axis)."""
     return GL_TO_CV @ R_gl, GL_TO_CV @ t_gl
-
-
-def kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rigid fit ``dst ~ R @ src + t`` (least squares, det R = +1).
-
-    Args:
-        src: (N, 3) points, N >= 3, not collinear.
-        dst: (N, 3) points.
-
-    Returns:
-        ``(R (3, 3), t (3,))``.
-    """
-    src_c, dst_c = src.mean(0), dst.mean(0)
-    H = (src - src_c).T @ (dst - dst_c)
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(Vt.T @ U.T))
-    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
-    return R, dst_c - R @ src_c
 
 
 def _check_record(record: EvalRecord) -> None:

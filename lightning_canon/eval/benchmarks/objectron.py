@@ -38,14 +38,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from lightning_canon.eval.benchmarks.common import (
     EntryFault,
     EvalRecord,
     flip_opengl_to_opencv,
-    kabsch,
 )
 from lightning_canon.eval.symmetry import normalize_category, symmetry_of
+from lightning_canon.geometry.wahba import kabsch
 
 __all__ = ["NAME", "ObjectronAdapter", "fit_intrinsics", "messages"]
 
@@ -277,7 +278,8 @@ class ObjectronAdapter:
         kp_obj = kp_obj * scale
         kp_gl = np.array([[k.point_3d.x, k.point_3d.y, k.point_3d.z] for k in ann.keypoints])
         uv = np.array([[k.point_2d.x * W, k.point_2d.y * H] for k in ann.keypoints])
-        R_gl, t_gl = kabsch(kp_obj, kp_gl)
+        fit = kabsch(torch.from_numpy(kp_obj)[None], torch.from_numpy(kp_gl)[None])
+        R_gl, t_gl = fit.R[0].numpy(), fit.t[0].numpy()
         R, t = flip_opengl_to_opencv(R_gl, t_gl)
         x_cv = kp_obj @ R.T + t
         if np.any(x_cv[:, 2] <= 0):

@@ -44,6 +44,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from kornia.geometry.conversions import quaternion_to_rotation_matrix
 
 from lightning_canon.data import crops
 from lightning_canon.eval.benchmarks.common import (
@@ -57,7 +59,6 @@ __all__ = [
     "NAME",
     "Omni6DPoseAdapter",
     "find_object_meta",
-    "quaternion_wxyz_to_matrix",
     "read_exr_channel",
     "read_mask_ids",
     "symmetry_class",
@@ -125,18 +126,6 @@ def find_object_meta(root: Path) -> Path:
     raise FileNotFoundError(
         f"no Omni6DPose object metadata {OBJECT_META} in {root} or {root.parent} "
         "(it ships with the dataset's Meta folder)"
-    )
-
-
-def quaternion_wxyz_to_matrix(q: Any) -> np.ndarray:
-    """Unit quaternion ``(w, x, y, z)`` (normalised here) -> rotation matrix (3, 3)."""
-    w, x, y, z = np.asarray(q, dtype=np.float64).reshape(4) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
     )
 
 
@@ -316,7 +305,10 @@ class Omni6DPoseAdapter:
                 described = instances[info["oid"]]
                 label = described["tag"]["symmetry"]
                 symmetry = symmetry_class(label)
-                R = quaternion_wxyz_to_matrix(obj["quaternion_wxyz"])
+                q = np.asarray(obj["quaternion_wxyz"], dtype=np.float64).reshape(4)
+                # normalised here, so a zero quaternion gives NaN (a bad rotation), not identity
+                q = torch.from_numpy(q / np.linalg.norm(q))
+                R = quaternion_to_rotation_matrix(q).numpy()
                 t = np.asarray(obj["translation"], dtype=np.float64).reshape(3)
                 size = np.asarray(info["scale"], np.float64) * np.asarray(
                     described["dimensions"], np.float64
