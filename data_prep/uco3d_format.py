@@ -59,6 +59,7 @@ from types import TracebackType
 from typing import Any
 
 import numpy as np
+import trimesh
 
 __all__ = [
     "DISTORTION_ORDER",
@@ -806,31 +807,11 @@ class VideoReader:
 
 # ------------------------------------------------------------------------------------- ply
 
-_PLY_TYPES = {
-    "char": "i1",
-    "int8": "i1",
-    "uchar": "u1",
-    "uint8": "u1",
-    "short": "i2",
-    "int16": "i2",
-    "ushort": "u2",
-    "uint16": "u2",
-    "int": "i4",
-    "int32": "i4",
-    "uint": "u4",
-    "uint32": "u4",
-    "float": "f4",
-    "float32": "f4",
-    "double": "f8",
-    "float64": "f8",
-}
-
 
 def read_ply_points(path: Path) -> np.ndarray:
-    """The ``x, y, z`` of the ``vertex`` element of a PLY file, float64 (N, 3).
+    """The vertex positions of a PLY point cloud (``ascii`` or binary), float64 (N, 3).
 
-    Handles ``ascii``, ``binary_little_endian`` and ``binary_big_endian`` files whose elements
-    before ``vertex`` (if any) have only scalar properties.
+    Read with trimesh (``process=False``: the points as stored, none merged or dropped).
 
     Raises:
         SequenceFault: ``missing_point_cloud`` if absent, ``bad_point_cloud`` if unreadable.
@@ -838,69 +819,18 @@ def read_ply_points(path: Path) -> np.ndarray:
     if not path.is_file():
         raise SequenceFault("missing_point_cloud", f"{path.name} not found")
     try:
-        with open(path, "rb") as f:
-            if f.readline().strip() != b"ply":
-                raise ValueError("not a PLY file")
-            fmt, elements = None, []
-            while True:
-                line = f.readline()
-                if not line:
-                    raise ValueError("header has no end_header")
-                words = line.decode("ascii", "replace").split()
-                if not words or words[0] in ("comment", "obj_info"):
-                    continue
-                if words[0] == "end_header":
-                    break
-                if words[0] == "format":
-                    fmt = words[1]
-                elif words[0] == "element":
-                    elements.append((words[1], int(words[2]), []))
-                elif words[0] == "property":
-                    if words[1] == "list":
-                        elements[-1][2].append((words[-1], None))
-                    else:
-                        elements[-1][2].append((words[2], _PLY_TYPES[words[1]]))
-            endian = {"binary_little_endian": "<", "binary_big_endian": ">"}.get(fmt)
-            for name, count, props in elements:
-                if any(t is None for _, t in props):
-                    raise ValueError(f"list properties in element {name!r} are not supported")
-                if fmt == "ascii":
-                    rows = [f.readline().split() for _ in range(count)]
-                    data = np.asarray(rows, np.float64).reshape(count, len(props))
-                    columns = {p: data[:, i] for i, (p, _) in enumerate(props)}
-                elif endian is not None:
-                    dtype = np.dtype([(p, endian + t) for p, t in props])
-                    raw = f.read(dtype.itemsize * count)
-                    if len(raw) != dtype.itemsize * count:
-                        raise ValueError("file is truncated")
-                    arr = np.frombuffer(raw, dtype=dtype)
-                    columns = {p: arr[p] for p, _ in props}
-                else:
-                    raise ValueError(f"unknown PLY format {fmt!r}")
-                if name == "vertex":
-                    xyz = np.stack([columns[a] for a in ("x", "y", "z")], axis=-1)
-                    return xyz.astype(np.float64)
-            raise ValueError("no vertex element")
-    except (ValueError, KeyError, OSError) as e:
+        cloud = trimesh.load(path, file_type="ply", process=False)
+    except Exception as e:  # a malformed file raises whatever the parser trips on
         raise SequenceFault("bad_point_cloud", f"{path.name}: {e}") from e
+    vertices = getattr(cloud, "vertices", None)
+    if vertices is None:
+        raise SequenceFault("bad_point_cloud", f"{path.name}: no vertex element")
+    return np.asarray(vertices, np.float64).reshape(-1, 3)
 
 
 def write_ply_points(path: Path, xyz: np.ndarray, rgb: np.ndarray | None = None) -> None:
-    """Write a binary little-endian PLY of float32 ``x, y, z`` and uchar ``red, green, blue``."""
+    """Write a binary little-endian PLY point cloud of N >= 1 float32 ``x, y, z`` (and uchar
+    colours, stored as RGBA)."""
     xyz = np.asarray(xyz, np.float32).reshape(-1, 3)
-    rgb = np.zeros_like(xyz, dtype=np.uint8) if rgb is None else np.asarray(rgb, np.uint8)
-    dtype = np.dtype(
-        [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
-    )
-    arr = np.empty(len(xyz), dtype)
-    arr["x"], arr["y"], arr["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    arr["red"], arr["green"], arr["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
-    header = (
-        "ply\nformat binary_little_endian 1.0\n"
-        f"element vertex {len(xyz)}\n"
-        "property float x\nproperty float y\nproperty float z\n"
-        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
-    )
-    with open(path, "wb") as f:
-        f.write(header.encode("ascii"))
-        f.write(arr.tobytes())
+    colors = None if rgb is None else np.asarray(rgb, np.uint8)
+    trimesh.PointCloud(xyz, colors=colors).export(path, file_type="ply", encoding="binary")

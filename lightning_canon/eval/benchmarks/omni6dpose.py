@@ -149,7 +149,10 @@ def read_exr_channel(path: Path, prefer: tuple[str, ...] = ("R", "Y", "V")) -> n
     """First preferred channel of a single-part scanline OpenEXR file as float64 (H, W).
 
     Supports NONE, ZIPS and ZIP compression and UINT/HALF/FLOAT channels (what renderers write
-    for instance masks); anything else raises ``ValueError``.
+    for instance masks); anything else raises ``ValueError``. Not ``cv2.imread``: OpenCV reads EXR
+    only when built with OpenEXR and with ``OPENCV_IO_ENABLE_OPENEXR=1`` set before ``import
+    cv2``, and the ``opencv-python-headless`` wheels this project installs are built without it
+    (``cv2.getBuildInformation()`` lists ``OpenEXR: NO``; ``imread`` returns None).
     """
     buf = Path(path).read_bytes()
     if buf[:4] != b"\x76\x2f\x31\x01":
