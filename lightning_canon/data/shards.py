@@ -8,7 +8,11 @@ mode 0644), so the same samples always give byte-identical shards.
 
 A writer owns the shard set of its prefix in its folder: when it closes, the
 ``{prefix}-{index:06d}.tar`` (and ``.partial``) files it did not write, left by an earlier and
-larger run, are removed, so the folder holds exactly the shards the new manifest lists.
+larger run, are removed, so the folder holds exactly the shards the new manifest lists. Writers
+that stage and publish each shard themselves (``data_prep.uco3d`` on any store) use
+:func:`write_tar`, which writes the same bytes. What every writer checks first lives here too: that
+its output folder can be written (:func:`out_folder_problem`) and the largest stored image side
+(:data:`MAX_IMAGE_SIDE`).
 """
 
 from __future__ import annotations

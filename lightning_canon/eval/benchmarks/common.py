@@ -170,8 +170,8 @@ def record_to_group(
     :func:`~lightning_canon.geometry.cameras.crop_resize_camera`; the image, mask and valid map are
     warped with that ``A`` (:func:`~lightning_canon.data.crops.warp_view`) and ``K_crop = [A; 0 0
     1] @ K``, so ``project(points, K_crop, R_gt, t_gt) == A(project(points, K, R_gt, t_gt))``.
-    Pixels outside the image are grey and not ``valid``;
-    without a dataset mask the (unpadded) box is filled.
+    Pixels outside the image are grey and not ``valid``; without a dataset mask the (unpadded) box
+    is filled.
 
     Args:
         record: the record.
