@@ -13,7 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from data_prep import benchmarks, synthetic
+from data_prep import benchmarks
+from data_prep.synthetic import main as synthetic_main
+from lightning_canon.data import synthetic
 from lightning_canon.data.datamodule import SequenceGroupDataModule
 from lightning_canon.data.shards import ShardWriter
 
@@ -102,5 +104,5 @@ def test_synthetic_generator_takes_no_names_from_outside_its_tables(tmp_path):
             categories=["../../evil"], progress=False,
         )  # fmt: skip
     with pytest.raises(SystemExit):
-        synthetic.main(["--out", str(tmp_path), "--categories", "../evil"])
+        synthetic_main(["--out", str(tmp_path), "--categories", "../evil"])
     assert not any(tmp_path.parent.glob("evil*"))

@@ -21,7 +21,9 @@ from pathlib import Path
 
 import pytest
 
-from data_prep import benchmarks, synthetic
+from data_prep import benchmarks
+from data_prep.synthetic import main as synthetic_main
+from lightning_canon.data import synthetic
 from lightning_canon.data.shards import ShardWriter
 
 REPO = Path(__file__).resolve().parents[2]
@@ -133,7 +135,7 @@ def test_synthetic_bad_argument_leaves_a_complete_dataset_untouched(tmp_path, ca
         ("--val-fraction", "1.5"),
     ):
         argv = ["--out", str(tmp_path), "--no-progress", flag, value]
-        _one_line_exit_2(_in_process(synthetic.main, argv, capsys), flag)
+        _one_line_exit_2(_in_process(synthetic_main, argv, capsys), flag)
         assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == files, flag
 
 
@@ -142,7 +144,7 @@ def test_synthetic_out_naming_a_file_is_a_user_error(tmp_path, capsys):
     target.write_text("keep me")
     for out in (target, target / "sub"):
         argv = ["--out", str(out), "--sequences", "2", "--no-progress"]
-        _one_line_exit_2(_in_process(synthetic.main, argv, capsys), "--out", "not a folder")
+        _one_line_exit_2(_in_process(synthetic_main, argv, capsys), "--out", "not a folder")
     assert target.read_text() == "keep me"
 
 
