@@ -50,7 +50,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import io
 import json
 import math
 import multiprocessing
@@ -58,7 +57,6 @@ import os
 import queue
 import re
 import sys
-import tarfile
 import tempfile
 import time
 from collections import Counter
@@ -76,7 +74,7 @@ from typing import Any
 
 import numpy as np
 
-from data_prep._cli import MAX_IMAGE_SIDE, OneLineParser, out_folder_problem
+from data_prep._cli import OneLineParser
 from data_prep.storage import PARTIAL, Store, is_url
 from data_prep.uco3d_format import (
     MetadataError,
@@ -95,6 +93,7 @@ from data_prep.uco3d_format import (
     undistortion_maps,
 )
 from lightning_canon.data import schema
+from lightning_canon.data.shards import MAX_IMAGE_SIDE, out_folder_problem, write_tar
 
 __all__ = [
     "ConversionError",
@@ -342,6 +341,7 @@ def crop_view(
     import cv2
     import torch
 
+    from lightning_canon.data.crops import square_box
     from lightning_canon.geometry.cameras import crop_resize_camera, resize_camera
 
     H, W = mask_prob.shape
@@ -354,9 +354,9 @@ def crop_view(
     outline = (centres[:, None, :] + corners).reshape(-1, 2)  # pixel corners of the boundary
     und = undistort_pixels(outline, K, D)
     (x0, y0), (x1, y1) = und.min(0), und.max(0)
-    side = max(x1 - x0, y1 - y0) * (1.0 + 2.0 * margin)
-    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
-    box = torch.tensor([cx - side / 2, cy - side / 2, cx + side / 2, cy + side / 2])
+    square = square_box(np.array([x0, y0, x1, y1]), margin)
+    side = square[2] - square[0]
+    box = torch.from_numpy(square)
     K_t = torch.from_numpy(np.asarray(K, np.float64))
 
     # Downsampling crops are resampled at 2 S and area-averaged to S (no aliasing); crops with
@@ -536,24 +536,9 @@ def convert_sequence(
 
 def _write_tar(store: Store, name: str, samples: Sequence[dict[str, Any]]) -> tuple[int, str]:
     """Write encoded samples as ``name`` (staged, then renamed or uploaded); return (bytes,
-    sha256).
-
-    Members are ``{key}.{member}`` with fixed metadata (USTAR, mtime 0, uid/gid 0, mode 0644),
-    the conventions of :mod:`data_prep.shards`, so equal samples give equal bytes.
-    """
+    sha256). The bytes are those of :func:`lightning_canon.data.shards.write_tar`."""
     staged = store.staging_path(name)
-    with tarfile.open(staged, "w", format=tarfile.USTAR_FORMAT) as tar:
-        for sample in samples:
-            key = sample["__key__"]
-            for member, data in sample.items():
-                if member.startswith("__"):
-                    continue
-                schema.check_member_safe(member)
-                info = tarfile.TarInfo(f"{key}.{member}")
-                info.size = len(data)
-                info.mtime, info.mode, info.uid, info.gid = 0, 0o644, 0, 0
-                info.uname = info.gname = ""
-                tar.addfile(info, io.BytesIO(data))
+    write_tar(staged, samples)
     digest = hashlib.sha256()
     with open(staged, "rb") as f:
         while chunk := f.read(1 << 22):

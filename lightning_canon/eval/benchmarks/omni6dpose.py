@@ -44,12 +44,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from kornia.geometry.conversions import quaternion_to_rotation_matrix
 
+from lightning_canon.data import crops
 from lightning_canon.eval.benchmarks.common import (
     EntryFault,
     EvalRecord,
     box_corners,
-    box_from_mask,
 )
 from lightning_canon.eval.symmetry import normalize_category
 
@@ -57,7 +59,6 @@ __all__ = [
     "NAME",
     "Omni6DPoseAdapter",
     "find_object_meta",
-    "quaternion_wxyz_to_matrix",
     "read_exr_channel",
     "read_mask_ids",
     "symmetry_class",
@@ -128,18 +129,6 @@ def find_object_meta(root: Path) -> Path:
     )
 
 
-def quaternion_wxyz_to_matrix(q: Any) -> np.ndarray:
-    """Unit quaternion ``(w, x, y, z)`` (normalised here) -> rotation matrix (3, 3)."""
-    w, x, y, z = np.asarray(q, dtype=np.float64).reshape(4) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
 _EXR_DTYPES = {0: ("<u4", 4), 1: ("<f2", 2), 2: ("<f4", 4)}
 _EXR_LINES = {0: 1, 2: 1, 3: 16}  # compression -> scanlines per chunk (NONE, ZIPS, ZIP)
 
@@ -160,7 +149,10 @@ def read_exr_channel(path: Path, prefer: tuple[str, ...] = ("R", "Y", "V")) -> n
     """First preferred channel of a single-part scanline OpenEXR file as float64 (H, W).
 
     Supports NONE, ZIPS and ZIP compression and UINT/HALF/FLOAT channels (what renderers write
-    for instance masks); anything else raises ``ValueError``.
+    for instance masks); anything else raises ``ValueError``. Not ``cv2.imread``: OpenCV reads EXR
+    only when built with OpenEXR and with ``OPENCV_IO_ENABLE_OPENEXR=1`` set before ``import
+    cv2``, and the ``opencv-python-headless`` wheels this project installs are built without it
+    (``cv2.getBuildInformation()`` lists ``OpenEXR: NO``; ``imread`` returns None).
     """
     buf = Path(path).read_bytes()
     if buf[:4] != b"\x76\x2f\x31\x01":
@@ -316,13 +308,18 @@ class Omni6DPoseAdapter:
                 described = instances[info["oid"]]
                 label = described["tag"]["symmetry"]
                 symmetry = symmetry_class(label)
-                R = quaternion_wxyz_to_matrix(obj["quaternion_wxyz"])
+                q = np.asarray(obj["quaternion_wxyz"], dtype=np.float64).reshape(4)
+                # normalised here, so a zero quaternion gives NaN (a bad rotation), not identity
+                q = torch.from_numpy(q / np.linalg.norm(q))
+                R = quaternion_to_rotation_matrix(q).numpy()
                 t = np.asarray(obj["translation"], dtype=np.float64).reshape(3)
                 size = np.asarray(info["scale"], np.float64) * np.asarray(
                     described["dimensions"], np.float64
                 )
                 mask = mask_ids == mask_id
-                box = box_from_mask(mask)
+                if not mask.any():
+                    raise EntryFault("empty_mask", "the object mask has no pixel")
+                box = crops.mask_box(mask, threshold=0)
                 category = normalize_category(str(info["class_name"]))
             except EntryFault as fault:
                 out.append(fault)

@@ -8,7 +8,11 @@ mode 0644), so the same samples always give byte-identical shards.
 
 A writer owns the shard set of its prefix in its folder: when it closes, the
 ``{prefix}-{index:06d}.tar`` (and ``.partial``) files it did not write, left by an earlier and
-larger run, are removed, so the folder holds exactly the shards the new manifest lists.
+larger run, are removed, so the folder holds exactly the shards the new manifest lists. Writers
+that stage and publish each shard themselves (``data_prep.uco3d`` on any store) use
+:func:`write_tar`, which writes the same bytes. What every writer checks first lives here too: that
+its output folder can be written (:func:`out_folder_problem`) and the largest stored image side
+(:data:`MAX_IMAGE_SIDE`).
 """
 
 from __future__ import annotations
@@ -17,7 +21,8 @@ import io
 import os
 import re
 import tarfile
-from collections.abc import Iterator, Mapping
+import tempfile
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -26,10 +31,38 @@ import numpy as np
 
 from lightning_canon.data import schema
 
-__all__ = ["ShardWriter", "check_prefix", "contact_sheet", "read_shard"]
+__all__ = [
+    "MAX_IMAGE_SIDE",
+    "ShardWriter",
+    "check_prefix",
+    "contact_sheet",
+    "out_folder_problem",
+    "read_shard",
+    "write_tar",
+]
+
+MAX_IMAGE_SIDE = 4096  # stored crops larger than this are a typo, not a dataset
 
 _PARTIAL_SUFFIX = ".partial"
 _PREFIX_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*")
+
+
+def out_folder_problem(out: str | os.PathLike) -> str | None:
+    """Why ``out`` cannot be made a writable folder (``None`` when it can); nothing is created.
+
+    The nearest existing folder on the way to ``out`` must be a folder in which a temporary
+    file can be made (at once removed).
+    """
+    out = Path(out)
+    existing = next((p for p in (out, *out.parents) if p.exists()), Path.cwd())
+    if not existing.is_dir():
+        return f"--out {out}: {existing} exists and is not a folder"
+    try:
+        with tempfile.TemporaryFile(dir=existing):
+            pass
+    except OSError as exn:
+        return f"--out {out}: {existing} is not writable ({exn.strerror or type(exn).__name__})"
+    return None
 
 
 def check_prefix(prefix: str) -> None:
@@ -37,6 +70,42 @@ def check_prefix(prefix: str) -> None:
     if not _PREFIX_RE.fullmatch(prefix):
         # The prefix becomes a file name in out_dir: never a path that could leave it.
         raise ValueError(f"shard prefix must match [A-Za-z0-9][A-Za-z0-9_-]*, got {prefix!r}")
+
+
+def _check_key(sample: Mapping[str, Any]) -> None:
+    key = str(sample["__key__"])
+    if "." in key or "/" in key:
+        raise ValueError(f"sample key must not contain '.' or '/': {key!r}")
+
+
+def _open_tar(path: Path) -> tarfile.TarFile:
+    return tarfile.open(path, "w", format=tarfile.USTAR_FORMAT)
+
+
+def _add_sample(tar: tarfile.TarFile, sample: Mapping[str, Any]) -> None:
+    """Members ``{key}.{member}`` with fixed metadata (USTAR, mtime 0, uid/gid 0, mode 0644)."""
+    key = str(sample["__key__"])
+    for name, data in sample.items():
+        if name.startswith("__"):
+            continue
+        schema.check_member_safe(name)
+        info = tarfile.TarInfo(f"{key}.{name}")
+        info.size = len(data)
+        info.mtime, info.mode, info.uid, info.gid = 0, 0o644, 0, 0
+        info.uname = info.gname = ""
+        tar.addfile(info, io.BytesIO(data))
+
+
+def write_tar(path: str | os.PathLike, samples: Iterable[Mapping[str, Any]]) -> None:
+    """Write ``samples`` as one tar at ``path`` (no rename, no folder bookkeeping).
+
+    The bytes are those :class:`ShardWriter` writes for the same samples; for writers that
+    stage and publish a shard themselves (e.g. to a URL store).
+    """
+    with _open_tar(Path(path)) as tar:
+        for sample in samples:
+            _check_key(sample)
+            _add_sample(tar, sample)
 
 
 class ShardWriter:
@@ -70,23 +139,13 @@ class ShardWriter:
 
     def write(self, sample: Mapping[str, Any]) -> None:
         """Append one sample: ``__key__`` plus member name -> bytes."""
-        key = str(sample["__key__"])
-        if "." in key or "/" in key:
-            raise ValueError(f"sample key must not contain '.' or '/': {key!r}")
+        _check_key(sample)
         if self._tar is None or self._count >= self.max_samples:
             self._finish_shard()
             self._partial = self.out_dir / (self.shard_name(len(self.shards)) + _PARTIAL_SUFFIX)
-            self._tar = tarfile.open(self._partial, "w", format=tarfile.USTAR_FORMAT)
+            self._tar = _open_tar(self._partial)
             self._count = 0
-        for name, data in sample.items():
-            if name.startswith("__"):
-                continue
-            schema.check_member_safe(name)
-            info = tarfile.TarInfo(f"{key}.{name}")
-            info.size = len(data)
-            info.mtime, info.mode, info.uid, info.gid = 0, 0o644, 0, 0
-            info.uname = info.gname = ""
-            self._tar.addfile(info, io.BytesIO(data))
+        _add_sample(self._tar, sample)
         self._count += 1
 
     def _finish_shard(self) -> None:
