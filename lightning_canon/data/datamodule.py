@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import os
 import tarfile
 from pathlib import Path
 from typing import Any, Literal
@@ -204,6 +205,10 @@ class SequenceGroupDataModule(L.LightningDataModule):
         seed: seed of the data streams and augmentation.
         synthetic: keyword arguments of ``data_prep.synthetic.generate_dataset``; when set and
             ``train_shards`` matches nothing, ``prepare_data`` generates the synthetic dataset.
+
+    The arguments are saved (``save_hyperparameters``) as plain data (paths as strings), so
+    every checkpoint holds them as ``datamodule_hyper_parameters`` and still loads with
+    ``torch.load(weights_only=True)``: inference takes its crop size and padding from there.
     """
 
     def __init__(
@@ -246,6 +251,10 @@ class SequenceGroupDataModule(L.LightningDataModule):
             raise ValueError(
                 f"train_sampling must be one of {sorted(TRAIN_SAMPLING)}, got {train_sampling!r}"
             )
+        # The checkpoint is the record: Lightning stores these arguments in every checkpoint as
+        # ``datamodule_hyper_parameters``, where inference reads the crop size and padding.
+        self.save_hyperparameters()
+        _make_plain(self.hparams)
         self.train_shards = train_shards
         self.val_shards = val_shards
         self.mapping_shards = mapping_shards
@@ -513,6 +522,39 @@ def _check_labelled(name: str, shard: str) -> None:
 
 
 _IGNORED_GENERATION_KEYS = frozenset({"out_dir", "workers", "progress"})
+
+
+def _plain(value: Any) -> Any:
+    """``value`` as plain data (numbers, strings, None, lists, tuples, dicts); TypeError if not.
+
+    Paths become strings and numpy scalars numbers; subclasses of the plain types become the
+    types themselves, so that a checkpoint holding them loads with ``weights_only=True``.
+    """
+    for plain in (bool, int, float, str):
+        if isinstance(value, plain):
+            return plain(value)
+    if value is None:
+        return None
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
+    if isinstance(value, np.generic):
+        return _plain(value.item())
+    if isinstance(value, dict):
+        return {_plain(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        items = [_plain(v) for v in value]
+        return items if isinstance(value, list) else tuple(items)
+    raise TypeError(f"{type(value).__name__} is not plain data")
+
+
+def _make_plain(hparams: dict[str, Any]) -> None:
+    """Make the saved arguments plain data in place; one that cannot be is dropped (warned)."""
+    for key in list(hparams):
+        try:
+            hparams[key] = _plain(hparams[key])
+        except TypeError as exn:
+            del hparams[key]
+            rank_zero_warn(f"the datamodule argument {key!r} is not stored in checkpoints ({exn})")
 
 
 def _same_generation(synthetic: dict[str, Any], manifest: Path) -> bool:

@@ -232,3 +232,30 @@ def test_geometric_augmentation_consistent_through_the_loader(shard_dir):
         for g in range(len(batch[schema.BATCH_SEQUENCE])):
             example = {k: v[g] for k, v in batch.items()}
             assert (fraction_in_mask(example) >= 0.9).all()
+
+
+def test_arguments_are_saved_as_plain_data_that_loads_with_weights_only(tmp_path):
+    import io
+
+    import numpy as np
+
+    dm = SequenceGroupDataModule(
+        train_shards=tmp_path / "train-*.tar",
+        crop_size=np.int64(48),
+        crop_padding=0.2,
+        synthetic={"out_dir": tmp_path / "data", "sizes": (32, 48)},
+    )
+    saved = dict(dm.hparams)  # what Lightning writes as datamodule_hyper_parameters
+    assert saved["crop_size"] == 48 and type(saved["crop_size"]) is int
+    assert saved["crop_padding"] == 0.2 and saved["train_shards"] == str(tmp_path / "train-*.tar")
+    assert saved["synthetic"] == {"out_dir": str(tmp_path / "data"), "sizes": (32, 48)}
+    buffer = io.BytesIO()
+    torch.save({"datamodule_hyper_parameters": saved}, buffer)
+    buffer.seek(0)
+    assert torch.load(buffer, weights_only=True)["datamodule_hyper_parameters"] == saved
+
+
+def test_an_argument_that_is_not_plain_data_is_left_out_of_the_checkpoint():
+    with pytest.warns(UserWarning, match="'synthetic' is not stored"):
+        dm = SequenceGroupDataModule(train_shards="x-*.tar", synthetic={"generator": object()})
+    assert "synthetic" not in dm.hparams and dm.hparams["crop_size"] == 64
