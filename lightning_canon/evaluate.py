@@ -46,8 +46,8 @@ Exit codes: 0 done; 2 bad input (missing shards, shards without ground truth or 
 that could run code when decoded, a bad or untrusted checkpoint, bad arguments; all but the
 ground truth checked before the model is loaded); 1 an unexpected internal error. Errors print
 one line on stderr; ``--debug`` shows the traceback. Checkpoints load as in
-:mod:`lightning_canon.predict` (``weights_only=True``; ``--trust-checkpoint`` for files that
-need full unpickling).
+:mod:`lightning_canon.checkpoint` (``weights_only=True``; ``--trust-checkpoint`` for files
+that need full unpickling), with the crop settings stored in the checkpoint.
 """
 
 from __future__ import annotations
@@ -66,15 +66,13 @@ from typing import Any
 
 import numpy as np
 
-from lightning_canon.predict import (
+from lightning_canon.checkpoint import LoadedCheckpoint, check_crop_size, load_checkpoint
+from lightning_canon.command_line import (
     EXIT_BAD_INPUT,
     EXIT_OK,
     InputError,
-    LoadedCheckpoint,
-    check_crop_size,
     check_device,
     check_output_folder,
-    load_checkpoint,
     run_guarded,
 )
 
@@ -688,7 +686,7 @@ def evaluate(
         mapping_limit: at most this many mapping groups (default: ``limit``).
         batch_size: groups per batch.
         split: for a folder ``data``, read ``<split>-*.tar``.
-        crop_size: override the network crop size found in the checkpoint's run.
+        crop_size: override the network crop size stored in the checkpoint.
         crop_padding: override the crop padding.
         num_workers: dataloader workers.
         device: torch device.
@@ -745,8 +743,8 @@ def evaluate(
         checkpoint = _untrained_copy(checkpoint, seed, device)
     readout = readout or checkpoint.module.readout
     warn: list[str] = []
-    if checkpoint.crop_source == "default":
-        warn.append(f"crop size not found with the checkpoint; using {checkpoint.crop_size}")
+    if checkpoint.crop_warning:
+        warn.append(checkpoint.crop_warning)
 
     # A caller's LoadedCheckpoint (the sweep reuses one across splits) keeps its own threshold.
     with _mask_threshold(checkpoint.module, mask_threshold) as used_threshold:

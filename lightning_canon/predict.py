@@ -41,13 +41,13 @@ that is unknown or absent, a checkpoint that is not a lightning_canon one, is co
 1 an unexpected internal error.
 Errors print one line on stderr; ``--debug`` shows the traceback instead.
 
-Checkpoints are read with ``torch.load(weights_only=True)``: tensors and plain data only, no
-code. Checkpoints written by ``train.py`` (LightningCLI) store the network as a
-``class_path``/``init_args`` config and load this way; the classes and functions they name must
-be on the allow-list of :mod:`lightning_canon.allowlist`. A checkpoint that stores pickled
-Python objects (e.g. a CanonModule built by hand with a network instance as a hyperparameter),
-or names other code, could run arbitrary code when loaded: it is refused unless
-``--trust-checkpoint`` is given, which you should only do for files you made or trust.
+Checkpoints are read safely by :func:`lightning_canon.checkpoint.load_checkpoint`
+(``torch.load(weights_only=True)``, names checked against :mod:`lightning_canon.allowlist`; a
+file that needs full unpickling or names other code is refused unless ``--trust-checkpoint``,
+which you should only give for files you made or trust). The crop size and padding are the
+training run's, stored in the checkpoint with the datamodule's hyperparameters
+(:func:`lightning_canon.checkpoint.crop_settings`); ``--crop-size`` overrides the size, and a
+checkpoint that does not record it gets a guess and a warning.
 """
 
 from __future__ import annotations
@@ -55,38 +55,33 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import pickle
 import sys
-import tempfile
 import warnings
-import zipfile
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
 
-from lightning_canon import allowlist
+from lightning_canon.checkpoint import LoadedCheckpoint, check_crop_size, load_checkpoint
+from lightning_canon.command_line import (
+    EXIT_BAD_INPUT,
+    EXIT_OK,
+    InputError,
+    check_device,
+    check_output_folder,
+    one_line,
+    run_guarded,
+)
 
 __all__ = [
-    "DEFAULT_CROP_PADDING",
-    "DEFAULT_CROP_SIZE",
     "DEFAULT_MAX_PIXELS",
-    "EXIT_BAD_INPUT",
-    "EXIT_ERROR",
     "EXIT_NO_POSE",
-    "EXIT_OK",
     "IMAGE_EXTENSIONS",
     "Crop",
-    "InputError",
-    "check_crop_size",
-    "check_device",
-    "check_output_folder",
-    "LoadedCheckpoint",
+    "LoadedImage",
     "crop_for_network",
     "default_intrinsics",
-    "load_checkpoint",
     "load_image",
     "load_mask",
     "main",
@@ -98,213 +93,13 @@ __all__ = [
     "vertex_colors",
 ]
 
-EXIT_OK = 0
-EXIT_ERROR = 1
-EXIT_BAD_INPUT = 2
 EXIT_NO_POSE = 3
 
-DEFAULT_CROP_SIZE = 64
-DEFAULT_CROP_PADDING = 0.1
 DEFAULT_MAX_PIXELS = 64_000_000
 MIN_IMAGE_SIDE = 8
-MAX_CROP_SIZE = 4096  # a crop this side is already 200 MB of activations per image
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".gif", ".ppm")
 GREY = 0.5  # crop border fill, as the training crops (128 / 255)
 OVERLAY_MAX_SIDE = 1024
-
-
-class InputError(ValueError):
-    """Bad user input: reported as one line on stderr with exit code 2."""
-
-
-# ---------------------------------------------------------------------------------- checkpoint
-@dataclass
-class LoadedCheckpoint:
-    """A CanonModule rebuilt from a checkpoint, with what inference needs to know about it.
-
-    Attributes:
-        module: the model, in eval mode.
-        path: the checkpoint file.
-        crop_size: side S of the crops the network was trained on.
-        crop_padding: mask-box padding fraction of the training/evaluation crops.
-        crop_source: where ``crop_size`` came from (``"argument"``, ``"checkpoint"``,
-            ``"config.yaml"``, ``"backbone"`` or ``"default"``).
-        trusted: True when the file needed full unpickling (``--trust-checkpoint``).
-        global_step: the training step the checkpoint was written at (-1 if unknown).
-        hyper_parameters: the stored hyperparameters as read (configs, not instances), enough
-            to rebuild the module.
-    """
-
-    module: Any
-    path: Path
-    crop_size: int
-    crop_padding: float
-    crop_source: str
-    trusted: bool
-    global_step: int
-    hyper_parameters: dict = field(default_factory=dict)
-
-
-def _run_config(path: Path) -> dict[str, Any]:
-    """The LightningCLI ``config.yaml`` of the run that wrote ``path`` (``{}`` if absent)."""
-    import yaml
-
-    for folder in (path.parent, path.parent.parent):
-        config = folder / "config.yaml"
-        if config.is_file():
-            try:
-                loaded = yaml.safe_load(config.read_text())  # plain data only, never code
-            except (OSError, yaml.YAMLError):
-                return {}
-            return loaded if isinstance(loaded, dict) else {}
-    return {}
-
-
-def _crop_settings(
-    path: Path, hparams: dict[str, Any], crop_size: int | None, crop_padding: float | None
-) -> tuple[int, float, str]:
-    """(crop size, crop padding, where the size came from); see :func:`load_checkpoint`."""
-    data = _run_config(path).get("data") or {}
-    data_args = (data.get("init_args") or {}) if isinstance(data, dict) else {}
-    padding = crop_padding
-    if padding is None:
-        padding = hparams.get("crop_padding", data_args.get("crop_padding", DEFAULT_CROP_PADDING))
-    if crop_size is not None:
-        return int(crop_size), float(padding), "argument"
-    if isinstance(hparams.get("crop_size"), int):
-        return int(hparams["crop_size"]), float(padding), "checkpoint"
-    if isinstance(data_args.get("crop_size"), int):
-        return int(data_args["crop_size"]), float(padding), "config.yaml"
-    net = hparams.get("net")
-    net_args = (net.get("init_args") or {}) if isinstance(net, dict) else {}
-    backbone = net_args.get("backbone") if isinstance(net_args.get("backbone"), dict) else {}
-    image_size = (backbone.get("init_args") or {}).get("image_size")
-    if isinstance(image_size, int):
-        return image_size, float(padding), "backbone"
-    return DEFAULT_CROP_SIZE, float(padding), "default"
-
-
-def load_checkpoint(
-    path: str | Path,
-    trust: bool = False,
-    device: str = "cpu",
-    crop_size: int | None = None,
-    crop_padding: float | None = None,
-) -> LoadedCheckpoint:
-    """Load a :class:`~lightning_canon.training.module.CanonModule` checkpoint safely.
-
-    The file is first read with ``torch.load(weights_only=True, mmap=True)`` (tensors and plain
-    containers only; nothing is executed and tensor data is not read yet) and checked: it must
-    be a Lightning checkpoint of a CanonModule, and every class or function its hyperparameters
-    name (``class_path`` or any other string jsonargparse could import) must be allowed by
-    :mod:`lightning_canon.allowlist` (LightningCLI rebuilds the network from them, under the
-    same rule). A file that needs full unpickling, or names other code, is refused unless
-    ``trust``.
-
-    The crop size is, in order: ``crop_size``; ``hyper_parameters["crop_size"]``; the run's
-    ``config.yaml`` next to the checkpoint folder (``data.init_args.crop_size``); a ViT
-    backbone's ``image_size``; else 64 (the demo's).
-
-    Args:
-        path: the ``.ckpt`` file.
-        trust: allow full unpickling and code outside the allow-list (only for trusted files).
-        device: torch device for the model.
-        crop_size: override of the network's crop size.
-        crop_padding: override of the crop padding fraction.
-
-    Returns:
-        A :class:`LoadedCheckpoint`.
-
-    Raises:
-        InputError: missing, empty, corrupt, foreign or untrusted checkpoint.
-    """
-    import torch
-
-    path = Path(path)
-    if not path.exists():
-        raise InputError(f"checkpoint not found: {path}")
-    if not path.is_file():
-        raise InputError(f"checkpoint is not a file: {path}")
-    if path.stat().st_size == 0:
-        raise InputError(f"checkpoint is empty: {path}")
-    if not zipfile.is_zipfile(path):
-        raise InputError(
-            f"{path} is not a PyTorch checkpoint (expected the zip format written by torch.save)"
-        )
-    needs_trust = False
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-    except pickle.UnpicklingError:
-        needs_trust = True
-        if not trust:
-            raise InputError(
-                f"{path} stores pickled Python objects (e.g. a network instance as a "
-                "hyperparameter), and loading it could run arbitrary code; re-run with "
-                "--trust-checkpoint only if you made or trust this file"
-            ) from None
-        ckpt = torch.load(path, map_location="cpu", weights_only=False, mmap=True)
-    except Exception as exn:
-        raise InputError(
-            f"{path} is a corrupt or unreadable checkpoint ({_one_line(exn)})"
-        ) from exn
-
-    if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
-        raise InputError(f"{path} is not a Lightning checkpoint (no 'state_dict')")
-    state, hparams = ckpt["state_dict"], ckpt.get("hyper_parameters")
-    if (
-        not isinstance(hparams, dict)
-        or "net" not in hparams
-        or not isinstance(state, dict)
-        or "vertices" not in state
-    ):
-        raise InputError(
-            f"{path} is not a lightning_canon CanonModule checkpoint (no 'net' hyperparameter "
-            "or 'vertices' buffer)"
-        )
-    foreign = allowlist.refused_names(hparams)
-    if foreign and not trust:
-        raise InputError(
-            f"{path} names code that is not allowed ({', '.join(foreign)}; {allowlist.rule()}), "
-            "which loading would import and call; re-run with --trust-checkpoint only if you "
-            "trust this file"
-        )
-    size, padding, source = _crop_settings(path, hparams, crop_size, crop_padding)
-    if size < 8:
-        raise InputError(f"crop size must be >= 8, got {size}")
-
-    from lightning_canon.training.module import CanonModule
-
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            with allowlist.enforced(not trust):
-                # Inference runs eagerly: a run trained with compile_network stores it.
-                module = CanonModule.load_from_checkpoint(
-                    path, map_location="cpu", weights_only=not needs_trust, compile_network=False
-                )
-    except Exception as exn:
-        if refused := allowlist.refused_import(exn):
-            raise InputError(
-                f"{path} names code that is not allowed ({refused}; {allowlist.rule()}); "
-                "re-run with --trust-checkpoint only if you trust this file"
-            ) from None
-        raise InputError(f"could not rebuild the model from {path} ({_one_line(exn)})") from exn
-    patch = int(getattr(module.net.backbone, "patch_size", 1))
-    if size % patch:
-        raise InputError(
-            f"crop size {size} ({source}) is not a multiple of the network's patch size {patch}"
-        )
-    module = module.to(device).eval()
-    return LoadedCheckpoint(
-        module=module,
-        path=path,
-        crop_size=size,
-        crop_padding=padding,
-        crop_source=source,
-        trusted=needs_trust or bool(foreign),
-        global_step=int(ckpt.get("global_step", -1)),
-        hyper_parameters=dict(hparams),
-    )
 
 
 # ------------------------------------------------------------------------------------ images
@@ -361,7 +156,7 @@ def _open_image(path: Path, max_pixels: int, what: str):
     except (Image.DecompressionBombError, Image.DecompressionBombWarning) as exn:
         raise InputError(f"{what} is too large to decode safely: {path} ({exn})") from None
     except (OSError, SyntaxError, ValueError) as exn:
-        raise InputError(f"{what} could not be decoded: {path} ({_one_line(exn)})") from None
+        raise InputError(f"{what} could not be decoded: {path} ({one_line(exn)})") from None
     return img
 
 
@@ -479,14 +274,6 @@ def default_intrinsics(height: int, width: int) -> np.ndarray:
     """
     f = float(max(height, width))
     return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
-
-
-def _box_of(mask: np.ndarray) -> np.ndarray | None:
-    rows = np.flatnonzero(mask.any(axis=1))
-    cols = np.flatnonzero(mask.any(axis=0))
-    if rows.size == 0:
-        return None
-    return np.array([cols[0], rows[0], cols[-1] + 1, rows[-1] + 1], dtype=np.float64)
 
 
 def _clip_box(box: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -626,13 +413,15 @@ def predict_image(
     """
     import torch
 
+    from lightning_canon.data.crops import mask_box
+
     module = checkpoint.module
     H, W = rgb.shape[:2]
     padding = checkpoint.crop_padding
     if box is None and mask is not None:
-        box = _box_of(mask)
-        if box is None:
+        if not mask.any():
             return _no_pose("the mask is empty: no object to crop")
+        box = mask_box(mask.astype(np.uint8), threshold=0)
     if box is None:
         box, padding = np.array([0.0, 0.0, float(W), float(H)]), 0.0
     crop = crop_for_network(rgb, K, box, checkpoint.crop_size, padding, mask)
@@ -813,84 +602,7 @@ def _json_result(
     }
 
 
-# ------------------------------------------------------------------------------- arguments
-def check_device(device: str) -> str:
-    """Raise :class:`InputError` unless ``device`` names a torch device present here.
-
-    An empty tensor is placed on it: that needs the device's runtime (CUDA, MPS, ...), not a
-    model, so ``cuda`` on a machine without CUDA fails here, before anything is loaded.
-    """
-    import torch
-
-    try:
-        torch.empty(0, device=torch.device(device))
-    except (RuntimeError, AssertionError, ValueError, TypeError) as exn:
-        raise InputError(f"--device {device!r} is not usable here ({_one_line(exn)})") from None
-    return device
-
-
-def check_output_folder(out: str | Path, flag: str = "--out") -> Path:
-    """Raise :class:`InputError` unless ``out`` is, or can be made, a writable folder.
-
-    Nothing is created: the nearest existing folder on the way to ``out`` must be a folder in
-    which a (nameless, at once removed) temporary file can be made.
-    """
-    out = Path(out)
-    existing = next((p for p in (out, *out.parents) if p.exists()), Path.cwd())
-    if not existing.is_dir():
-        raise InputError(f"{flag} {out}: {existing} exists and is not a folder")
-    try:
-        with tempfile.TemporaryFile(dir=existing):
-            pass
-    except OSError as exn:
-        raise InputError(f"{flag} {out}: cannot write in {existing} ({exn.strerror})") from None
-    return out
-
-
-def check_crop_size(crop_size: int | None) -> None:
-    """Raise :class:`InputError` for a ``--crop-size`` outside [8, :data:`MAX_CROP_SIZE`]."""
-    if crop_size is not None and not MIN_IMAGE_SIDE <= crop_size <= MAX_CROP_SIZE:
-        raise InputError(
-            f"--crop-size must be in [{MIN_IMAGE_SIDE}, {MAX_CROP_SIZE}], got {crop_size}"
-        )
-
-
 # --------------------------------------------------------------------------------------- CLI
-def _one_line(exn: BaseException) -> str:
-    text = " ".join(str(exn).split())
-    return text if len(text) <= 400 else text[:397] + "..."
-
-
-def run_guarded(body: Callable[[], int], debug: bool) -> int:
-    """Run a CLI body and turn failures into one stderr line and an exit code.
-
-    ``InputError`` -> ``EXIT_BAD_INPUT``; Ctrl-C -> 130; anything else -> ``EXIT_ERROR`` with
-    the exception's type. Warnings are silenced and tracebacks shown only with ``debug``.
-    """
-    try:
-        with warnings.catch_warnings():
-            if not debug:
-                warnings.simplefilter("ignore")
-            return body()
-    except InputError as exn:
-        if debug:
-            raise
-        print(f"error: {_one_line(exn)}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
-        print("error: interrupted", file=sys.stderr)
-        return 130
-    except Exception as exn:
-        if debug:
-            raise
-        print(
-            f"error: {type(exn).__name__}: {_one_line(exn)} (re-run with --debug for the "
-            "traceback)",
-            file=sys.stderr,
-        )
-        return EXIT_ERROR
-
-
 class _Parser(argparse.ArgumentParser):
     """argparse whose usage errors are one line on stderr and exit code 2."""
 
@@ -943,7 +655,7 @@ def _parser() -> argparse.ArgumentParser:
         "--crop-size",
         type=int,
         default=None,
-        help="network crop side (default: from the checkpoint's run)",
+        help="network crop side (default: the training run's, stored in the checkpoint)",
     )
     parser.add_argument(
         "--max-pixels",
@@ -1083,12 +795,8 @@ def run_cli(args: argparse.Namespace) -> int:
             f"warning: {ckpt.path} was loaded with full unpickling (--trust-checkpoint)",
             file=sys.stderr,
         )
-    if ckpt.crop_source == "default":
-        print(
-            f"warning: the crop size was not found with the checkpoint; assuming "
-            f"{ckpt.crop_size} (pass --crop-size)",
-            file=sys.stderr,
-        )
+    if ckpt.crop_warning:
+        print(f"warning: {ckpt.crop_warning}", file=sys.stderr)
     readout = args.readout or ckpt.module.readout
     cube_scale = float(ckpt.module.vertices.abs().max())
     out.mkdir(parents=True, exist_ok=True)
@@ -1098,7 +806,7 @@ def run_cli(args: argparse.Namespace) -> int:
         try:
             loaded, mask, image_box = first if first is not None else prepare(image_path, mask_path)
         except InputError as exn:  # folder mode: report, skip, exit 2 at the end
-            print(f"error: {_one_line(exn)}", file=sys.stderr)
+            print(f"error: {one_line(exn)}", file=sys.stderr)
             bad += 1
             continue
         H, W = loaded.rgb.shape[:2]

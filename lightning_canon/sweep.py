@@ -426,8 +426,8 @@ def _split_metrics(report: dict[str, Any]) -> dict[str, Any]:
 
 def _evaluate(row: Row, settings: SweepSettings, config: dict[str, Any]) -> dict[str, Any]:
     """Evaluate the row's last checkpoint on every split (module docstring)."""
+    from lightning_canon.checkpoint import load_checkpoint
     from lightning_canon.evaluate import evaluate
-    from lightning_canon.predict import load_checkpoint
 
     data = (config.get("data") or {}).get("init_args") or {}
     mapping = data.get("mapping_shards") or data.get("train_shards")

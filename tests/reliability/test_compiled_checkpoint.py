@@ -5,7 +5,7 @@ from __future__ import annotations
 import inference_helpers
 import torch
 
-from lightning_canon import predict
+from lightning_canon.checkpoint import load_checkpoint
 
 
 def test_predict_rebuilds_a_compiled_run_without_compiling(tmp_path):
@@ -13,6 +13,6 @@ def test_predict_rebuilds_a_compiled_run_without_compiling(tmp_path):
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
     ckpt["hyper_parameters"]["compile_network"] = {"backend": "eager"}
     torch.save(ckpt, path)
-    loaded = predict.load_checkpoint(path)
+    loaded = load_checkpoint(path)
     assert loaded.hyper_parameters["compile_network"] == {"backend": "eager"}
     assert loaded.module.net._compiled_call_impl is None

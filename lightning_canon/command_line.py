@@ -1,0 +1,102 @@
+"""What the command-line tools (``predict``, ``evaluate``) share: exit codes, errors, checks.
+
+A tool's body raises :class:`InputError` for anything the user can fix; :func:`run_guarded`
+turns it into one line on stderr and exit code 2, and any other failure into one line and exit
+code 1 (``--debug`` shows the traceback instead). The argument checks here raise
+:class:`InputError` before anything slow (the model) is loaded.
+"""
+
+from __future__ import annotations
+
+import sys
+import tempfile
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+
+__all__ = [
+    "EXIT_BAD_INPUT",
+    "EXIT_ERROR",
+    "EXIT_OK",
+    "InputError",
+    "check_device",
+    "check_output_folder",
+    "one_line",
+    "run_guarded",
+]
+
+EXIT_OK = 0
+EXIT_ERROR = 1
+EXIT_BAD_INPUT = 2
+
+
+class InputError(ValueError):
+    """Bad user input: reported as one line on stderr with exit code 2."""
+
+
+def one_line(exn: BaseException) -> str:
+    """The exception's message on one line, at most 400 characters."""
+    text = " ".join(str(exn).split())
+    return text if len(text) <= 400 else text[:397] + "..."
+
+
+def run_guarded(body: Callable[[], int], debug: bool) -> int:
+    """Run a CLI body and turn failures into one stderr line and an exit code.
+
+    ``InputError`` -> ``EXIT_BAD_INPUT``; Ctrl-C -> 130; anything else -> ``EXIT_ERROR`` with
+    the exception's type. Warnings are silenced and tracebacks shown only with ``debug``.
+    """
+    try:
+        with warnings.catch_warnings():
+            if not debug:
+                warnings.simplefilter("ignore")
+            return body()
+    except InputError as exn:
+        if debug:
+            raise
+        print(f"error: {one_line(exn)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exn:
+        if debug:
+            raise
+        print(
+            f"error: {type(exn).__name__}: {one_line(exn)} (re-run with --debug for the traceback)",
+            file=sys.stderr,
+        )
+        return EXIT_ERROR
+
+
+def check_device(device: str) -> str:
+    """Raise :class:`InputError` unless ``device`` names a torch device present here.
+
+    An empty tensor is placed on it: that needs the device's runtime (CUDA, MPS, ...), not a
+    model, so ``cuda`` on a machine without CUDA fails here, before anything is loaded.
+    """
+    import torch
+
+    try:
+        torch.empty(0, device=torch.device(device))
+    except (RuntimeError, AssertionError, ValueError, TypeError) as exn:
+        raise InputError(f"--device {device!r} is not usable here ({one_line(exn)})") from None
+    return device
+
+
+def check_output_folder(out: str | Path, flag: str = "--out") -> Path:
+    """Raise :class:`InputError` unless ``out`` is, or can be made, a writable folder.
+
+    Nothing is created: the nearest existing folder on the way to ``out`` must be a folder in
+    which a (nameless, at once removed) temporary file can be made.
+    """
+    out = Path(out)
+    existing = next((p for p in (out, *out.parents) if p.exists()), Path.cwd())
+    if not existing.is_dir():
+        raise InputError(f"{flag} {out}: {existing} exists and is not a folder")
+    try:
+        with tempfile.TemporaryFile(dir=existing):
+            pass
+    except OSError as exn:
+        raise InputError(f"{flag} {out}: cannot write in {existing} ({exn.strerror})") from None
+    return out
