@@ -11,8 +11,6 @@ from __future__ import annotations
 import inspect
 from pathlib import Path
 
-import yaml
-
 CROP_SIZE = 32
 
 TINY_MODEL = {
@@ -66,13 +64,18 @@ def build_module(seed: int = 0, cli_style: bool = True):
         return instantiate_module(CanonModule, dict(TINY_MODEL))
 
 
-def make_checkpoint(folder: Path, seed: int = 0, cli_style: bool = True, **tweaks) -> Path:
-    """Write ``folder/checkpoints/last.ckpt`` and the run's ``folder/config.yaml``.
+def make_checkpoint(
+    folder: Path, seed: int = 0, cli_style: bool = True, datamodule: bool = True, **tweaks
+) -> Path:
+    """Write ``folder/checkpoints/last.ckpt``, crop settings included as a training run does.
 
     Args:
         folder: the run folder (created).
         seed: weights seed.
         cli_style: hyperparameters as configs (loads with weights_only) or as objects.
+        datamodule: store the datamodule's hyperparameters (``crop_size`` :data:`CROP_SIZE`),
+            as Lightning does for every checkpoint of a run with a SequenceGroupDataModule;
+            False gives a checkpoint that does not record its crop settings.
         **tweaks: ``mask_bias`` (float) sets the mask head's last bias, to force every pixel
             to foreground (large positive) or background (large negative).
     """
@@ -100,8 +103,13 @@ def make_checkpoint(folder: Path, seed: int = 0, cli_style: bool = True, **tweak
     (folder / "checkpoints").mkdir(parents=True, exist_ok=True)
     path = folder / "checkpoints" / "last.ckpt"
     trainer.save_checkpoint(path)
-    config = {"data": {"init_args": {"crop_size": CROP_SIZE, "crop_padding": 0.1}}}
-    (folder / "config.yaml").write_text(yaml.safe_dump(config))
+    if datamodule:
+        from lightning_canon.data.datamodule import SequenceGroupDataModule
+
+        data = SequenceGroupDataModule("data/train-*.tar", crop_size=CROP_SIZE, crop_padding=0.1)
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        ckpt["datamodule_hyper_parameters"] = dict(data.hparams)  # as Lightning writes it
+        torch.save(ckpt, path)
     return path
 
 
