@@ -256,8 +256,10 @@ def load_checkpoint(
             "trust this file"
         )
     crop = crop_settings(ckpt, crop_size, crop_padding)
-    if crop.size < MIN_CROP_SIZE:
-        raise CheckpointError(f"crop size must be >= {MIN_CROP_SIZE}, got {crop.size}")
+    if not MIN_CROP_SIZE <= crop.size <= MAX_CROP_SIZE:  # what a file says is checked too
+        raise CheckpointError(
+            f"crop size {crop.size} ({crop.source}) is outside [{MIN_CROP_SIZE}, {MAX_CROP_SIZE}]"
+        )
 
     from lightning_canon.training.module import CanonModule
 

@@ -30,6 +30,7 @@ from lightning_canon import predict  # noqa: E402
 from lightning_canon.checkpoint import (  # noqa: E402
     DEFAULT_CROP_PADDING,
     DEFAULT_CROP_SIZE,
+    CheckpointError,
     crop_settings,
     load_checkpoint,
 )
@@ -218,3 +219,13 @@ def test_crop_padding_order():
     assert crop_settings(both).padding == 0.2
     assert crop_settings({"hyper_parameters": {"crop_padding": 0.3}}).padding == 0.3
     assert crop_settings({"datamodule_hyper_parameters": {"crop_padding": "x"}}).padding == 0.1
+
+
+@pytest.mark.parametrize("size", [4, 10**9])
+def test_a_crop_size_the_checkpoint_states_out_of_bounds_is_bad_input(tmp_path, size):
+    path = inference_helpers.make_checkpoint(tmp_path / "run")
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    ckpt["datamodule_hyper_parameters"]["crop_size"] = size
+    torch.save(ckpt, path)
+    with pytest.raises(CheckpointError, match=rf"crop size {size} \(datamodule\) is outside"):
+        load_checkpoint(path)
