@@ -142,6 +142,9 @@ def crop_settings(
         checkpoint: the loaded checkpoint dictionary.
         crop_size: override of the network's crop size.
         crop_padding: override of the crop padding fraction.
+
+    Returns:
+        :class:`CropSettings`.
     """
     data = checkpoint.get(DATAMODULE_HPARAMS_KEY)
     data = data if isinstance(data, dict) else {}
