@@ -79,17 +79,12 @@ from lightning_canon.predict import (
 )
 
 __all__ = [
-    "ERRORS",
-    "PROTOCOLS",
     "collect_predictions",
     "evaluate",
     "main",
     "resolve_shards",
 ]
 
-PROTOCOLS = ("mapped", "unmapped", "oracle")
-ERRORS = ("raw", "symmetric")
-THRESHOLDS = (15.0, 30.0)
 ORACLE_NOTE = (
     "ORACLE: per category the best of the 24 cube rotations, chosen on the evaluation set "
     "itself; an upper bound, not a transfer result. Report it separately."
@@ -347,90 +342,35 @@ def collect_predictions(
 
 
 # ----------------------------------------------------------------------------------- metrics
-def _fit_mappings(mp: dict[str, Any], inlier_deg: float) -> tuple[dict, Any, dict[str, Any]]:
+def _mapping_info(mp: dict[str, Any], mappings: Any, inlier_deg: float) -> dict[str, Any]:
+    """The report's ``mapping`` entry: status, counts and each category's fitted B."""
     from collections import Counter
 
-    from lightning_canon.eval import convention_mapping, fit_category_mappings
-
     ok = mp["ok"]
-    cats = [c for c, o in zip(mp["category"], ok.tolist(), strict=True) if o]
     info: dict[str, Any] = {
         "status": "fitted",
         "num_images": int(ok.numel()),
         "num_ok": int(ok.sum()),
         "inlier_deg": inlier_deg,
         "categories": {},
-        "global_B": None,
+        "global_B": None if mappings.global_B is None else mappings.global_B.tolist(),
     }
-    if not cats:
+    if not bool(ok.any()):
         info["status"] = "failed: PnP failed on every mapping image; identity used"
-        return {}, None, info
-    sym = mp["symmetry"].long()
-    mappings = fit_category_mappings(
-        mp["R_pred"], mp["R_gt"], mp["category"], sym, ok=ok, inlier_deg=inlier_deg
-    )
-    R_pred, R_gt = mp["R_pred"][ok], mp["R_gt"][ok]
-    sym_ok = sym[ok]
-    asym = sym_ok == 1
-    global_B = None
-    if bool(asym.any()):
-        global_B = convention_mapping(R_pred[asym], R_gt[asym], 1, inlier_deg=inlier_deg)
-        info["global_B"] = global_B.tolist()
+        return info
+    rows = list(zip(mp["category"], mp["symmetry"].tolist(), ok.tolist(), strict=True))
     for name in sorted(set(mp["category"])):
-        pairs = zip(mp["category"], sym.tolist(), strict=True)
-        counts = Counter(s for c, s in pairs if c == name)
-        B = mappings.get(name)
+        counts = Counter(s for c, s, _ in rows if c == name)
+        B = mappings.per_category.get(name)
         info["categories"][name] = {
             "B": None if B is None else B.tolist(),
             # the most frequent class; symmetry_counts has each sample's class
             "symmetry_class": counts.most_common(1)[0][0],
             "symmetry_counts": {str(s): counts[s] for s in sorted(counts)},
             "num_images": sum(counts.values()),
-            "num_ok": sum(1 for c in cats if c == name),
+            "num_ok": sum(1 for c, _, o in rows if c == name and o),
         }
-    return mappings, global_B, info
-
-
-def _errors(R_gt, R, symmetry, ok) -> dict[str, Any]:
-    import torch
-
-    from lightning_canon.eval import rotation_error_deg, symmetric_rotation_error_deg
-
-    nan = torch.full((R.shape[0],), float("nan"), dtype=torch.float64)
-    raw = torch.where(ok, rotation_error_deg(R_gt, R).double(), nan)
-    sym = torch.where(ok, symmetric_rotation_error_deg(R_gt, R, symmetry).double(), nan)
-    return {"raw": raw, "symmetric": sym}
-
-
-def _oracle_rotations(ev: dict[str, Any]):
-    import torch
-
-    from lightning_canon.eval import oracle_cube_mapping
-
-    R_out = ev["R_pred"].clone()
-    chosen: dict[str, Any] = {}
-    cats = ev["category"]
-    for name in sorted(set(cats)):
-        sel = torch.tensor([c == name for c in cats], dtype=torch.bool)
-        use = sel & ev["ok"]
-        if not bool(use.any()):
-            chosen[name] = {"index": None, "B": None}
-            continue
-        best = oracle_cube_mapping(
-            ev["R_pred"][use], ev["R_gt"][use], ev["symmetry"][use], criterion="median"
-        )
-        R_out[sel] = ev["R_pred"][sel] @ best.B.to(R_out)
-        chosen[name] = {"index": int(best.index), "B": best.B.tolist()}
-    return R_out, chosen
-
-
-def _stats(summary: dict[str, float], group: str) -> dict[str, float]:
-    return {
-        "median_deg": summary[f"{group}/median"],
-        "acc15": summary[f"{group}/acc15"],
-        "acc30": summary[f"{group}/acc30"],
-        "count": int(summary[f"{group}/count"]),
-    }
+    return info
 
 
 def _finite(value: Any) -> Any:
@@ -497,6 +437,8 @@ def _plot(path: Path, report: dict[str, Any]) -> None:
 
 
 def _write_outputs(out: Path, report: dict[str, Any], ev: dict[str, Any], errs: dict) -> dict:
+    from lightning_canon.eval.protocol import ERRORS
+
     out.mkdir(parents=True, exist_ok=True)
     files = {
         "summary_json": str(out / "summary.json"),
@@ -506,7 +448,7 @@ def _write_outputs(out: Path, report: dict[str, Any], ev: dict[str, Any], errs: 
         "plot": str(out / "accuracy_by_symmetry.png"),
     }
     report["files"] = files
-    protocols = [p for p in PROTOCOLS if p in report["results"]]
+    protocols = list(report["results"])  # in PROTOCOLS order
 
     rows = []
     for p in protocols:
@@ -711,7 +653,7 @@ def evaluate(
     """
     import torch
 
-    from lightning_canon.eval import apply_category_mappings, summarize
+    from lightning_canon.eval import protocol
 
     if readout is not None and readout not in ("argmax", "expected"):
         raise InputError(f"--readout must be 'argmax' or 'expected', got {readout!r}")
@@ -750,8 +692,7 @@ def evaluate(
 
     # A caller's LoadedCheckpoint (the sweep reuses one across splits) keeps its own threshold.
     with _mask_threshold(checkpoint.module, mask_threshold) as used_threshold:
-        mappings: dict[str, Any] = {}
-        global_B = None
+        mappings = None
         if mapping_shards is not None:
             mp = collect_predictions(
                 checkpoint,
@@ -763,7 +704,8 @@ def evaluate(
                 progress,
                 desc="mapping set",
             )
-            mappings, global_B, mapping_info = _fit_mappings(mp, inlier_deg)
+            mappings = protocol.fit_mappings(protocol.PosePredictions.of(mp), inlier_deg)
+            mapping_info = _mapping_info(mp, mappings, inlier_deg)
             mapping_info["shards"] = mapping_shards
             mapping_info["skipped_samples"] = int(mp["skipped"])
             if not mapping_info["status"].startswith("fitted"):
@@ -786,48 +728,23 @@ def evaluate(
     for line in notices:  # unchecked shards, and one line per kind of skip and set
         print(f"WARNING: {line}", file=sys.stderr)
     warn += notices
-    cats = ev["category"]
-    ok = ev["ok"]
-    eye = torch.eye(3, dtype=torch.float64)
-    sources: dict[str, str] = {}
-    for name in sorted(set(cats)):
-        sources[name] = (
-            "category" if name in mappings else "global" if global_B is not None else "identity"
-        )
-    rotations = {"unmapped": ev["R_pred"]}
-    if mapping_shards is not None:
-        fallback = global_B if global_B is not None else eye
-        rotations["mapped"] = apply_category_mappings(
-            ev["R_pred"], cats, mappings, default=fallback.double()
-        )
-    rotations["oracle"], oracle_choice = _oracle_rotations(ev)
-
-    errs = {
-        p: _errors(ev["R_gt"], rotations[p], ev["symmetry"], ok)
-        for p in PROTOCOLS
-        if p in rotations
+    preds = protocol.PosePredictions.of(ev)
+    scores = protocol.score(preds, mappings)
+    sources = {} if mappings is None else protocol.mapping_sources(preds.category, mappings)
+    oracle_choice = {
+        name: {"index": None, "B": None}
+        if best is None
+        else {"index": int(best.index), "B": best.B.tolist()}
+        for name, best in scores.oracle.items()
     }
-    sym_labels = [str(int(s)) for s in ev["symmetry"].tolist()]
-    results: dict[str, Any] = {}
-    for p, by_error in errs.items():
-        results[p] = {}
-        for e, values in by_error.items():
-            summary = summarize(values, cats, THRESHOLDS)
-            per_sym = summarize(values, sym_labels, THRESHOLDS)
-            results[p][e] = {
-                "overall": _stats(summary, "overall"),
-                "category_mean": _stats(summary, "category_mean"),
-                "per_category": {c: _stats(summary, c) for c in sorted(set(cats))},
-                "per_symmetry_class": {s: _stats(per_sym, s) for s in sorted(set(sym_labels))},
-            }
     per_category = {}
-    for name in sorted(set(cats)):
-        sel = torch.tensor([c == name for c in cats], dtype=torch.bool)
+    for name in sorted(set(preds.category)):
+        sel = torch.tensor([c == name for c in preds.category], dtype=torch.bool)
         per_category[name] = {
-            "symmetry_class": int(ev["symmetry"][sel][0]),
+            "symmetry_class": int(preds.symmetry[sel][0]),
             "num_images": int(sel.sum()),
-            "pnp_failure_rate": float(1.0 - ok[sel].double().mean()),
-            "mapping_source": sources[name] if mapping_shards is not None else "absent",
+            "pnp_failure_rate": float(1.0 - preds.ok[sel].double().mean()),
+            "mapping_source": sources.get(name, "absent"),
             "oracle_cube_rotation": oracle_choice[name]["index"],
         }
     report: dict[str, Any] = {
@@ -843,19 +760,19 @@ def evaluate(
         "mapping_from": None if mapping_from is None else str(mapping_from),
         "mapping": mapping_info,
         "headline_protocol": "mapped" if mapping_shards is not None else "unmapped",
-        "num_images": len(cats),
-        "pnp_failure_rate": float(1.0 - ok.double().mean()),
+        "num_images": len(preds.category),
+        "pnp_failure_rate": float(1.0 - preds.ok.double().mean()),
         "skipped_samples": int(ev["skipped"]),
         "skipped": skipped,
-        "thresholds_deg": list(THRESHOLDS),
+        "thresholds_deg": list(protocol.THRESHOLDS),
         "oracle_note": ORACLE_NOTE,
         "oracle_choice": oracle_choice,
-        "results": results,
+        "results": scores.results,
         "per_category": per_category,
         "warnings": warn,
     }
     if out is not None:
-        _write_outputs(Path(out), report, ev, errs)
+        _write_outputs(Path(out), report, ev, scores.errors)
     return _finite(report)
 
 
@@ -950,17 +867,14 @@ def _print_summary(report: dict[str, Any]) -> None:
             kinds = f" ({_kinds(rec['by_kind'])})" if rec["total"] else ""
             parts.append(f"{label} {rec['total']}{kinds}")
     print(f"  skipped samples: {'; '.join(parts)}")
-    for p in PROTOCOLS:
-        if p not in report["results"]:
-            continue
+
+    def fmt(v):
+        return "nan" if v is None else f"{v:.3f}"
+
+    for p, by_error in report["results"].items():  # in PROTOCOLS order
         label = "ORACLE" if p == "oracle" else p
-        for e in ERRORS:
-            o = report["results"][p][e]["overall"]
-            c = report["results"][p][e]["category_mean"]
-
-            def fmt(v):
-                return "nan" if v is None else f"{v:.3f}"
-
+        for e, stats in by_error.items():
+            o, c = stats["overall"], stats["category_mean"]
             print(
                 f"  {label:>8} {e:>9}: median {fmt(o['median_deg'])} deg, Acc@15 "
                 f"{fmt(o['acc15'])}, Acc@30 {fmt(o['acc30'])} | category mean Acc@30 "

@@ -293,3 +293,57 @@ def test_mask_threshold_leaves_a_callers_checkpoint_as_it_was(world):
     report = ev.evaluate(loaded, str(data), progress=False, mask_threshold=0.0)
     assert report["mask_threshold"] == 0.0
     assert float(loaded.module.hparams.mask_threshold) == before
+
+
+def test_validation_and_evaluate_score_the_same_predictions(world, monkeypatch):
+    """The same views scored by PnPValidation and by evaluate: the same numbers, key by key.
+
+    Noisy poses, failed views, mixed symmetry classes, a category the mapping set lacks (the
+    global mapping) and a cube-rotated category (the ORACLE's job).
+    """
+    from lightning_canon.geometry.rotations import random_rotation, rotation_y
+    from lightning_canon.training import PnPValidation
+
+    ckpt, data = world
+    B = {
+        "car": rotation_y(torch.tensor(0.7, dtype=torch.float64)),
+        "mug": torch.eye(3, dtype=torch.float64)[[1, 2, 0]],
+    }
+
+    def views(seed: int, cats: dict) -> dict:
+        rows = _planted(16, cats, seed)
+        g = torch.Generator().manual_seed(seed)
+        n = len(rows["category"])
+        noise = random_rotation(n, generator=g).double()
+        # up to about 40 deg of noise: R_gt = exp(w) R_pred B, with |w| scaled down
+        noise = torch.linalg.matrix_exp(0.35 * (noise - noise.transpose(-1, -2)) / 2)
+        rows["R_pred"] = noise @ rows["R_pred"]
+        rows["symmetry"] = torch.tensor([1, 2, 0, 4] * (n // 4))
+        return rows
+
+    test_cats = {**B, "bus": B["car"]}  # bus: not in the mapping set
+    sets = {"mapping set": views(0, B), "evaluate": views(1, test_cats)}
+    monkeypatch.setattr(ev, "collect_predictions", lambda *a, desc="evaluate", **k: sets[desc])
+    report = ev.evaluate(
+        ev.load_checkpoint(ckpt), str(data), mapping_from=str(data), progress=False
+    )
+
+    cb = PnPValidation()
+    for idx, name in enumerate(("mapping set", "evaluate")):
+        cb._collect(
+            {k: sets[name][k] for k in ("R_pred", "R_gt", "ok", "symmetry", "category")}, idx
+        )
+    val = cb.compute()
+    mapped = report["results"]["mapped"]["symmetric"]
+    assert report["per_category"]["bus"]["mapping_source"] == "global"
+    assert val["val/acc30"] == mapped["overall"]["acc30"]
+    assert val["val/acc15"] == mapped["overall"]["acc15"]
+    assert val["val/median_deg"] == mapped["overall"]["median_deg"]
+    assert val["val/category_acc30"] == mapped["category_mean"]["acc30"]
+    for cat, stats in mapped["per_category"].items():
+        assert val[f"val/acc30/{cat}"] == stats["acc30"]
+        assert val[f"val/median_deg/{cat}"] == stats["median_deg"]
+    oracle = report["results"]["oracle"]["symmetric"]["overall"]["acc30"]
+    assert val["val/oracle_acc30"] == oracle
+    assert 0.0 < val["val/acc30"] < 1.0
+    assert val["val/pnp_ok"] == pytest.approx(1 - report["pnp_failure_rate"])

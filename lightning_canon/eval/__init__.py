@@ -1,4 +1,4 @@
-"""Evaluation: symmetry-aware rotation metrics, convention mapping, symmetry labels."""
+"""Evaluation: rotation metrics, convention mapping, the scoring protocol, symmetry labels."""
 
 from lightning_canon.eval.mapping import (
     OracleMapping,
@@ -10,7 +10,6 @@ from lightning_canon.eval.mapping import (
     oracle_cube_mapping,
 )
 from lightning_canon.eval.metrics import (
-    PoseErrorMetric,
     accuracy_at,
     rotation_error_deg,
     summarize,
@@ -21,7 +20,6 @@ from lightning_canon.eval.symmetry import load_symmetry_table, normalize_categor
 
 __all__ = [
     "OracleMapping",
-    "PoseErrorMetric",
     "accuracy_at",
     "apply_category_mappings",
     "apply_mapping",

@@ -373,7 +373,7 @@ def oracle_cube_mapping(
     R_pred: Tensor,
     R_gt: Tensor,
     symmetry: Tensor | int = 1,
-    criterion: str = "median",
+    criterion: str = "acc30",
 ) -> OracleMapping:
     """ORACLE: the cube rotation that best maps predictions to ground truth ON THIS SET.
 

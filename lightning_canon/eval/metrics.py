@@ -24,14 +24,11 @@ from collections.abc import Sequence
 
 import torch
 from torch import Tensor
-from torchmetrics import Metric
-from torchmetrics.utilities import dim_zero_cat
 
 from lightning_canon.geometry.rotations import geodesic_deg, rotation_y
 
 __all__ = [
     "SYMMETRY_CLASSES",
-    "PoseErrorMetric",
     "accuracy_at",
     "frame_agreement",
     "rotation_error_deg",
@@ -354,78 +351,3 @@ def summarize(
         out[f"category_mean/{key}"] = sum(values) / len(values) if values else float("nan")
     out["category_mean/count"] = float(len(per_category))
     return out
-
-
-class PoseErrorMetric(Metric):
-    """Accumulates per-sample rotation errors and category ids; computes :func:`summarize`.
-
-    The states are the concatenated errors and category ids with ``dist_reduce_fx="cat"``, so
-    under DDP every rank's samples are gathered before ``compute`` and the medians are exact.
-
-    Example:
-        >>> metric = PoseErrorMetric(category_names=["car", "mug"])
-        >>> metric.update(torch.tensor([5.0, 40.0]), torch.tensor([0, 1]))
-        >>> metric.compute()["overall/acc30"].item()
-        0.5
-    """
-
-    full_state_update = False
-    higher_is_better = None
-    is_differentiable = False
-
-    def __init__(
-        self,
-        category_names: Sequence[str] | None = None,
-        thresholds: Sequence[float] = (15.0, 30.0),
-        **kwargs,
-    ) -> None:
-        """Create the metric.
-
-        Args:
-            category_names: Names of the integer category ids, used as keys of ``compute``.
-            thresholds: Accuracy thresholds in degrees.
-            **kwargs: Passed to :class:`torchmetrics.Metric`.
-        """
-        super().__init__(**kwargs)
-        self.category_names = list(category_names) if category_names is not None else None
-        self.thresholds = tuple(float(t) for t in thresholds)
-        self.add_state("errors", default=[], dist_reduce_fx="cat")
-        self.add_state("category_ids", default=[], dist_reduce_fx="cat")
-
-    def update(self, errors: Tensor, category_ids: Tensor) -> None:
-        """Add a batch.
-
-        Args:
-            errors: (B,) errors in degrees (NaN for failed predictions).
-            category_ids: (B,) integer category ids.
-        """
-        errors = torch.as_tensor(errors, device=self.device).reshape(-1)
-        category_ids = torch.as_tensor(category_ids, device=self.device).reshape(-1)
-        if errors.shape != category_ids.shape:
-            raise ValueError(
-                f"errors and category_ids must both have shape (B,), got {tuple(errors.shape)} "
-                f"and {tuple(category_ids.shape)}"
-            )
-        if category_ids.is_floating_point():
-            raise ValueError("category_ids must be an integer tensor of shape (B,)")
-        self.errors.append(errors.double())
-        self.category_ids.append(category_ids.long())
-
-    def compute(self) -> dict[str, Tensor]:
-        """Summary over everything accumulated (see :func:`summarize`), as scalar tensors."""
-        errors = dim_zero_cat(self.errors) if self.errors else torch.zeros(0)
-        ids = (
-            dim_zero_cat(self.category_ids)
-            if self.category_ids
-            else torch.zeros(0, dtype=torch.long)
-        )
-        summary = summarize(
-            errors.cpu(),
-            ids.cpu(),
-            thresholds=self.thresholds,
-            category_names=self.category_names,
-        )
-        return {
-            key: torch.tensor(value, dtype=torch.float64, device=self.device)
-            for key, value in summary.items()
-        }

@@ -9,7 +9,6 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.distributed as dist
 from lightning.pytorch import Callback, LightningModule, Trainer
 from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor
@@ -147,25 +146,22 @@ class AugmentationSchedule(Callback):
         self._push(trainer)
 
 
-def _gather_objects(items: list[Any]) -> list[Any]:
-    """Concatenate per-rank lists on every rank (identity without torch.distributed)."""
-    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
-        return items
-    gathered: list[list[Any] | None] = [None] * dist.get_world_size()
-    dist.all_gather_object(gathered, items)
-    return [x for part in gathered for x in (part or [])]
+_POSE_FIELDS = {"R_pred": (3, 3), "R_gt": (3, 3), "ok": (), "symmetry": ()}
 
 
 class PnPValidation(Callback):
     """Single-view pose accuracy on held-out instances, through a per-category convention mapping.
 
-    Collects the per-view outputs of ``CanonModule.validation_step`` on up to three loaders:
-    the *mapping* loader (training sequences, or a benchmark's training split, with their
-    ground truth) fits one mapping ``B_c`` per category with ``R_gt ~ R_pred @ B_c``
-    (symmetry-aware, robust; failed poses left out); the *evaluation* loader (held-out
-    instances) is scored after mapping with the symmetry-aware geodesic error, failures counting
-    as 180 deg; the optional *frames* loader (multi-view sequences without ground truth, such as
-    uCO3D) gives the label-free view agreement. Logged (identical on every rank):
+    Collects the per-view outputs of ``CanonModule.validation_step`` on up to three loaders and
+    scores them with :mod:`lightning_canon.eval.protocol`, the protocol of
+    ``python -m lightning_canon.evaluate``: the *mapping* loader (training sequences, or a
+    benchmark's training split, with their ground truth) fits the mappings ``B_c`` with
+    ``R_gt ~ R_pred @ B_c`` (:func:`~lightning_canon.eval.protocol.fit_mappings`; a category
+    it lacks gets the global mapping); the *evaluation* loader (held-out instances) is scored
+    after mapping with the symmetry-aware geodesic error, failures counting as 180 deg; the
+    optional *frames* loader (multi-view sequences without ground truth, such as uCO3D) gives
+    the label-free view agreement. Every rank's views are gathered before scoring
+    (:class:`~lightning_canon.eval.protocol.GatheredRows`). Logged (identical on every rank):
 
     - ``val/acc30``, ``val/acc15``, ``val/median_deg`` (all views pooled),
       ``val/category_acc30`` (mean over categories), ``val/acc30/<cat>``, ``val/median_deg/<cat>``;
@@ -176,8 +172,9 @@ class PnPValidation(Callback):
       the fraction of a category's sequences whose aligned frame is within 30 deg of the
       category's medoid frame (``lightning_canon.eval.metrics.frame_agreement``), averaged
       over categories;
-    - ``val/oracle_acc30``: ORACLE, per category the best of the 24 cube rotations chosen ON the
-      evaluation set (the research code's protocol; an upper bound, not a transfer number);
+    - ``val/oracle_acc30``: ORACLE, per category the best of the 24 cube rotations by Acc@30
+      chosen ON the evaluation set (:func:`~lightning_canon.eval.protocol.oracle_mappings`; an
+      upper bound, not a transfer number);
     - ``val/view_agree30``, ``val/view_agree30/<cat>`` (frames loader only): per sequence, the
       fraction of its views whose single-view pose, moved into the sequence frame by the view's
       SfM camera, lies within 30 deg of the sequence's medoid view
@@ -187,10 +184,8 @@ class PnPValidation(Callback):
       object frames.
 
     The pose metrics need an evaluation loader, ``val/frame_agree30`` an evaluation or mapping
-    loader of labelled multi-view groups; each set is optional. The mapping fit is
-    :func:`lightning_canon.eval.mapping.fit_category_mappings` with each view's own symmetry
-    class, as in ``python -m lightning_canon.evaluate``; ``last_mappings`` keeps the latest
-    fitted ``B_c`` (category name -> (3, 3)).
+    loader of labelled multi-view groups; each set is optional. ``last_mappings`` keeps the
+    latest fitted ``B_c`` (category name -> (3, 3)).
 
     Args:
         mapping_dataloader_idx: index of the mapping loader among the validation loaders.
@@ -222,16 +217,23 @@ class PnPValidation(Callback):
         self._mapping_idx = mapping_dataloader_idx
         self._eval_idx = eval_dataloader_idx
         self._views_idx = -1 if frames_dataloader_idx is None else frames_dataloader_idx
-        self._outputs: dict[int, list[dict[str, Any]]] = {}
-        self._frames: dict[int, list[dict[str, Any]]] = {}
-        self._views: list[dict[str, Any]] = []
+        self._device = torch.device("cpu")
+        self._reset()
         self.last_metrics: dict[str, float] = {}
         self.last_mappings: dict[str, Tensor] = {}
 
     def _reset(self) -> None:
-        self._outputs = {}
-        self._frames = {}
-        self._views = []
+        from lightning_canon.eval.protocol import GatheredRows
+
+        self._eval = GatheredRows(_POSE_FIELDS).to(self._device)
+        self._mapping = GatheredRows(_POSE_FIELDS).to(self._device)
+        self._frames = GatheredRows({"frame": (3, 3), "symmetry": ()}).to(self._device)
+        self._views = GatheredRows({"agreement": ()}).to(self._device)
+
+    def _start(self, pl_module: LightningModule | None) -> None:
+        # The states live on the module's device: NCCL gathers CUDA tensors only.
+        self._device = getattr(pl_module, "device", None) or torch.device("cpu")
+        self._reset()
 
     def _resolve_indices(self, trainer: Trainer) -> None:
         """Use the datamodule's loader names (``val_loader_names``) when it declares them."""
@@ -251,16 +253,18 @@ class PnPValidation(Callback):
 
     def on_validation_epoch_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
         self._resolve_indices(trainer)
-        self._reset()
+        self._start(pl_module)
 
     def on_test_epoch_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
         # The test loader holds held-out sequences; their own predictions fit the mapping
         # (reported under the test prefix; an optimistic number, like the oracle).
         self._mapping_idx, self._eval_idx, self._views_idx = 0, 0, -1
-        self._reset()
+        self._start(pl_module)
 
     def _collect_views(self, outputs: Any, batch: Any) -> None:
-        """Single-view poses and SfM cameras of a frames batch, grouped (G, V)."""
+        """View agreement of each group of a frames batch (single-view poses, SfM cameras)."""
+        from lightning_canon.eval.metrics import view_agreement
+
         if not isinstance(outputs, dict) or "R_pred" not in outputs or not isinstance(batch, dict):
             return
         R_cam_seq = batch.get(schema.BATCH_R)
@@ -268,14 +272,12 @@ class PnPValidation(Callback):
             return
         G, V = R_cam_seq.shape[:2]
         categories = outputs.get(schema.BATCH_CATEGORY, ["all"] * (G * V))
-        self._views.append(
-            {
-                "R_pred": outputs["R_pred"].double().reshape(G, V, 3, 3),
-                "R_cam_seq": R_cam_seq.detach().double().cpu(),
-                "ok": outputs["ok"].bool().reshape(G, V),
-                "category": list(categories[::V]),
-            }
+        agreement = view_agreement(
+            outputs["R_pred"].double().reshape(G, V, 3, 3),
+            R_cam_seq.detach().double().cpu(),
+            outputs["ok"].bool().reshape(G, V),
         )
+        self._views.update(list(categories[::V]), agreement=agreement)
 
     def _collect(self, outputs: Any, dataloader_idx: int, batch: Any = None) -> None:
         if dataloader_idx == self._views_idx:
@@ -284,24 +286,17 @@ class PnPValidation(Callback):
         if not isinstance(outputs, dict) or "R_pred" not in outputs or "R_gt" not in outputs:
             return
         n = outputs["R_pred"].shape[0]
-        row = {
-            "R_pred": outputs["R_pred"].double(),
-            "R_gt": outputs["R_gt"].double(),
-            "ok": outputs["ok"].bool(),
-            "symmetry": outputs.get("symmetry", torch.ones(n, dtype=torch.long)),
-            "category": outputs.get(schema.BATCH_CATEGORY, ["all"] * n),
-        }
-        self._outputs.setdefault(dataloader_idx, []).append(row)
+        sym = torch.as_tensor(outputs.get("symmetry", torch.ones(n))).reshape(-1)
+        categories = list(outputs.get(schema.BATCH_CATEGORY, ["all"] * n))
+        row = {"R_pred": outputs["R_pred"], "R_gt": outputs["R_gt"], "ok": outputs["ok"]}
+        for rows, idx in ((self._eval, self._eval_idx), (self._mapping, self._mapping_idx)):
+            if dataloader_idx == idx:
+                rows.update(categories, symmetry=sym, **row)
         frame = outputs.get("frame")
-        if frame is not None and frame.shape[0] > 0 and n % frame.shape[0] == 0:
-            views = n // frame.shape[0]
-            self._frames.setdefault(dataloader_idx, []).append(
-                {
-                    "frame": frame.double(),
-                    "category": list(row["category"][::views]),
-                    "symmetry": torch.as_tensor(row["symmetry"]).long()[::views],
-                }
-            )
+        if dataloader_idx == self._mapping_idx and frame is not None and 0 < frame.shape[0]:
+            if n % frame.shape[0] == 0:
+                views = n // frame.shape[0]
+                self._frames.update(categories[::views], frame=frame, symmetry=sym[::views])
 
     def on_validation_batch_end(
         self,
@@ -325,121 +320,74 @@ class PnPValidation(Callback):
     ) -> None:
         self._collect(outputs, dataloader_idx)
 
-    @staticmethod
-    def _concat(rows: list[dict[str, Any]]) -> dict[str, Any] | None:
-        if not rows:
-            return None
-        return {
-            "R_pred": torch.cat([r["R_pred"] for r in rows]),
-            "R_gt": torch.cat([r["R_gt"] for r in rows]),
-            "ok": torch.cat([r["ok"] for r in rows]),
-            "symmetry": torch.cat([torch.as_tensor(r["symmetry"]).long() for r in rows]),
-            "category": [c for r in rows for c in r["category"]],
-        }
-
     def compute(self, prefix: str | None = None) -> dict[str, float]:
         """Metrics from everything collected so far (gathered over ranks).
 
         Args:
             prefix: metric prefix; ``self.prefix`` when None.
         """
-        from lightning_canon.eval.mapping import (
-            apply_category_mappings,
-            fit_category_mappings,
-            oracle_cube_mapping,
-        )
-        from lightning_canon.eval.metrics import (
-            frame_agreement,
-            summarize,
-            symmetric_rotation_error_deg,
+        from lightning_canon.eval.metrics import frame_agreement
+        from lightning_canon.eval.protocol import (
+            ConventionMappings,
+            PosePredictions,
+            fit_mappings,
+            score,
         )
 
         p = prefix or self.prefix
-        metrics: dict[str, float] = self._view_metrics(p)
-        ev = self._concat(_gather_objects(self._outputs.get(self._eval_idx, [])))
-        mp = self._concat(_gather_objects(self._outputs.get(self._mapping_idx, [])))
+        metrics: dict[str, float] = {}
+        views = self._views.gather()
+        if views is not None:
+            self._log_agreement(metrics, f"{p}/view_agree30", views, views["agreement"])
+        ev, mp, frames = (r.gather() for r in (self._eval, self._mapping, self._frames))
         if ev is None:
             return metrics
-        eye = torch.eye(3, dtype=torch.float64)
-
-        def errors_after(data: dict[str, Any], mappings: dict[str, Tensor]) -> Tensor:
-            R = apply_category_mappings(data["R_pred"], data["category"], mappings, default=eye)
-            err = symmetric_rotation_error_deg(data["R_gt"], R, data["symmetry"])
-            return torch.where(data["ok"], err, torch.full_like(err, float("nan")))
-
-        mappings: dict[str, Tensor] = {}
-        if mp is not None and bool(mp["ok"].any()):
-            mappings = fit_category_mappings(
-                mp["R_pred"],
-                mp["R_gt"],
-                mp["category"],
-                mp["symmetry"],
-                ok=mp["ok"],
-                inlier_deg=self.inlier_deg,
-            )
-            mp_summary = summarize(errors_after(mp, mappings), mp["category"])
-            metrics[f"{p}/mapping_acc30"] = mp_summary["overall/acc30"]
+        mappings = ConventionMappings({}, None)
+        if mp is not None and bool(mp["ok"].bool().any()):
+            mp = PosePredictions.of(mp)
+            mappings = fit_mappings(mp, self.inlier_deg)
+            own = score(mp, mappings, oracle=False).results["mapped"]["symmetric"]
+            metrics[f"{p}/mapping_acc30"] = own["overall"]["acc30"]
         else:
             rank_zero_warn("PnPValidation: no mapping poses; the identity mapping is used")
-        self.last_mappings = mappings
+        self.last_mappings = mappings.per_category
 
-        frames = _gather_objects(self._frames.get(self._mapping_idx, []))
-        if frames:
-            agreement = frame_agreement(
-                torch.cat([f["frame"] for f in frames]),
-                [c for f in frames for c in f["category"]],
-                torch.cat([f["symmetry"] for f in frames]),
-            )
+        if frames is not None:
+            agreement = frame_agreement(frames["frame"], frames["category"], frames["symmetry"])
             if agreement:
                 metrics[f"{p}/frame_agree30"] = sum(agreement.values()) / len(agreement)
                 if self.per_category:
                     for cat, value in agreement.items():
                         metrics[f"{p}/frame_agree30/{cat}"] = value
 
-        summary = summarize(errors_after(ev, mappings), ev["category"])
-        metrics[f"{p}/acc30"] = summary["overall/acc30"]
-        metrics[f"{p}/acc15"] = summary["overall/acc15"]
-        metrics[f"{p}/median_deg"] = summary["overall/median"]
-        metrics[f"{p}/category_acc30"] = summary["category_mean/acc30"]
-        metrics[f"{p}/pnp_ok"] = float(ev["ok"].double().mean())
+        ev = PosePredictions.of(ev)
+        scores = score(ev, mappings, oracle=self.oracle).results
+        mapped = scores["mapped"]["symmetric"]
+        metrics[f"{p}/acc30"] = mapped["overall"]["acc30"]
+        metrics[f"{p}/acc15"] = mapped["overall"]["acc15"]
+        metrics[f"{p}/median_deg"] = mapped["overall"]["median_deg"]
+        metrics[f"{p}/category_acc30"] = mapped["category_mean"]["acc30"]
+        metrics[f"{p}/pnp_ok"] = float(ev.ok.double().mean())
         if self.per_category:
-            for cat in sorted(set(ev["category"])):
-                metrics[f"{p}/acc30/{cat}"] = summary[f"{cat}/acc30"]
-                metrics[f"{p}/median_deg/{cat}"] = summary[f"{cat}/median"]
+            for cat, stats in mapped["per_category"].items():
+                metrics[f"{p}/acc30/{cat}"] = stats["acc30"]
+                metrics[f"{p}/median_deg/{cat}"] = stats["median_deg"]
         if self.oracle:
-            hits, count = 0.0, 0
-            for cat in sorted(set(ev["category"])):
-                sel = torch.tensor([c == cat for c in ev["category"]], dtype=torch.bool)
-                R_pred = torch.where(ev["ok"][sel][:, None, None], ev["R_pred"][sel], eye)
-                R_gt = ev["R_gt"][sel]
-                sym = ev["symmetry"][sel]
-                best = oracle_cube_mapping(R_pred, R_gt, sym, criterion="acc30")
-                err = symmetric_rotation_error_deg(R_gt, R_pred @ best.B, sym)
-                err = torch.where(ev["ok"][sel], err, torch.full_like(err, 180.0))
-                hits += float((err <= 30.0).double().sum())
-                count += int(sel.sum())
-            metrics[f"{p}/oracle_acc30"] = hits / max(1, count)
+            metrics[f"{p}/oracle_acc30"] = scores["oracle"]["symmetric"]["overall"]["acc30"]
         return metrics
 
-    def _view_metrics(self, p: str) -> dict[str, float]:
-        """``<p>/view_agree30`` (and per category) from the frames loader; {} without one."""
-        from lightning_canon.eval.metrics import view_agreement
-
-        rows = _gather_objects(self._views)
-        if not rows:
-            return {}
-        per_group = torch.cat(
-            [view_agreement(r["R_pred"], r["R_cam_seq"], r["ok"]) for r in rows]
-        ).tolist()
+    def _log_agreement(
+        self, metrics: dict[str, float], key: str, rows: dict[str, Any], values: Tensor
+    ) -> None:
+        """``key``: the mean over categories of the per-category mean of ``values``."""
         by_category: dict[str, list[float]] = {}
-        for cat, value in zip([c for r in rows for c in r["category"]], per_group, strict=True):
+        for cat, value in zip(rows["category"], values.tolist(), strict=True):
             by_category.setdefault(cat, []).append(value)
         agreement = {c: sum(v) / len(v) for c, v in sorted(by_category.items())}
-        metrics = {f"{p}/view_agree30": sum(agreement.values()) / len(agreement)}
+        metrics[key] = sum(agreement.values()) / len(agreement)
         if self.per_category:
             for cat, value in agreement.items():
-                metrics[f"{p}/view_agree30/{cat}"] = value
-        return metrics
+                metrics[f"{key}/{cat}"] = value
 
     def _finish(self, pl_module: LightningModule, prefix: str | None = None) -> None:
         metrics = self.compute(prefix)

@@ -1,4 +1,4 @@
-"""Rotation metrics against hand-computed cases; the torchmetrics class against summarize."""
+"""Rotation metrics against hand-computed cases."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from lightning_canon.eval.metrics import (
-    PoseErrorMetric,
     accuracy_at,
     frame_agreement,
     rotation_error_deg,
@@ -118,24 +117,6 @@ def test_summarize_hand_case() -> None:
     assert out["mug/acc15"] == pytest.approx(0.5)
     assert out["category_mean/acc30"] == pytest.approx((2 / 3 + 1 / 2) / 2)
     assert out["category_mean/count"] == 2
-
-
-def test_metric_matches_summarize_over_batches() -> None:
-    g = torch.Generator().manual_seed(2)
-    errors = torch.rand(50, generator=g, dtype=torch.float64) * 90
-    ids = torch.randint(0, 3, (50,), generator=g)
-    names = ["car", "bottle", "bench"]
-    metric = PoseErrorMetric(category_names=names)
-    for chunk in range(0, 50, 16):
-        metric.update(errors[chunk : chunk + 16], ids[chunk : chunk + 16])
-    got = metric.compute()
-    ref = summarize(errors, [names[i] for i in ids.tolist()])
-    assert set(got) == set(ref)
-    for key, value in ref.items():
-        assert got[key].item() == pytest.approx(value), key
-    metric.reset()
-    with pytest.raises(ValueError, match="category_ids"):
-        metric.update(torch.zeros(3), torch.zeros(2, dtype=torch.long))
 
 
 def test_symmetry_table() -> None:

@@ -110,7 +110,7 @@ def test_pnp_validation_logs_frame_agreement_of_the_mapping_sequences():
     assert metrics["val/frame_agree30"] == pytest.approx(5 / 7)
     assert metrics["val/frame_agree30/car"] == pytest.approx(5 / 7)
     cb._reset()
-    assert cb._frames == {}
+    assert cb._frames.update_count == 0
 
 
 def test_pnp_validation_scores_an_unlabelled_frames_loader_by_view_agreement():
@@ -155,7 +155,7 @@ def test_pnp_validation_scores_an_unlabelled_frames_loader_by_view_agreement():
     trainer.datamodule.val_loader_names = ["mapping", "val"]
     cb.on_validation_epoch_start(trainer, None)
     cb.on_validation_batch_end(trainer, None, frames_out, {"R_cam_seq": R_cam_seq}, 0, 2)
-    assert cb._views == [] and cb.compute() == {}
+    assert cb._views.update_count == 0 and cb.compute() == {}
 
 
 def test_validation_step_returns_the_aligned_frame_of_each_group():

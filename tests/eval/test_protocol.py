@@ -1,0 +1,81 @@
+"""The scoring protocol: the ORACLE's criterion, the mapping fallbacks, rows gathered in order."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from lightning_canon.eval.mapping import oracle_cube_mapping
+from lightning_canon.eval.protocol import (
+    ConventionMappings,
+    GatheredRows,
+    PosePredictions,
+    fit_mappings,
+    mapping_sources,
+    score,
+)
+from lightning_canon.geometry.rotations import random_rotation, rotation_x, rotation_y
+
+
+def _preds(R_pred, R_gt, cats, sym=1, ok=None) -> PosePredictions:
+    n = len(cats)
+    return PosePredictions.of(
+        {
+            "R_pred": R_pred,
+            "R_gt": R_gt,
+            "ok": torch.ones(n, dtype=torch.bool) if ok is None else ok,
+            "symmetry": torch.full((n,), sym),
+            "category": cats,
+        }
+    )
+
+
+def _deg(x: float) -> torch.Tensor:
+    return torch.tensor(math.radians(x), dtype=torch.float64)
+
+
+def test_oracle_chooses_by_acc30_not_by_median():
+    # R_pred = R_gt @ Y: under the identity 4 views are 29 deg off (Acc@30 0.4, median 55);
+    # under C = R_y(90 deg) 3 views are exact and 3 are 35 deg off (Acc@30 0.3, median 35).
+    # Acc@30 keeps the identity where the median would take C.
+    g = torch.Generator().manual_seed(0)
+    R_gt = random_rotation(10, generator=g).double()
+    C = rotation_y(_deg(90.0))
+    Y = torch.stack([rotation_x(_deg(29.0))] * 4 + [C.T] * 3 + [rotation_y(_deg(-55.0))] * 3)
+    preds = _preds(R_gt @ Y, R_gt, ["car"] * 10)
+    by_median = oracle_cube_mapping(preds.R_pred, preds.R_gt, 1, criterion="median")
+    assert torch.allclose(by_median.B, C, atol=1e-9)
+    scores = score(preds, None)
+    assert scores.oracle["car"].index == 0 and scores.oracle["car"].criterion == "acc30"
+    oracle = scores.results["oracle"]["symmetric"]["overall"]
+    assert oracle["acc30"] == pytest.approx(0.4) and oracle["median_deg"] == pytest.approx(55.0)
+
+
+def test_categories_without_a_mapping_use_the_global_one():
+    g = torch.Generator().manual_seed(1)
+    B = rotation_y(torch.tensor(0.4, dtype=torch.float64))
+    R_gt = random_rotation(8, generator=g).double()
+    mappings = fit_mappings(_preds(R_gt @ B.T, R_gt, ["car"] * 8))
+    assert torch.allclose(mappings.global_B, B, atol=1e-9)
+    assert mapping_sources(["car", "bus"], mappings) == {"bus": "global", "car": "category"}
+    assert mapping_sources(["bus"], ConventionMappings({}, None)) == {"bus": "identity"}
+    test = _preds(R_gt @ B.T, R_gt, ["bus"] * 8)
+    mapped = score(test, mappings, oracle=False).results["mapped"]["raw"]["overall"]
+    assert mapped["median_deg"] < 1e-6 and set(score(test, None).results) == {
+        "unmapped",
+        "oracle",
+    }
+
+
+def test_gathered_rows_keep_each_field_and_name_in_order():
+    rows = GatheredRows({"R": (3, 3), "ok": ()})
+    assert rows.gather() is None
+    for names in (["car", "bus"], ["mug"]):
+        rows.update(names, R=torch.eye(3).expand(len(names), 3, 3), ok=torch.ones(len(names)))
+    out = rows.gather()
+    assert out["category"] == ["car", "bus", "mug"] and out["R"].shape == (3, 3, 3)
+    assert out["ok"].dtype == torch.float64
+    with pytest.raises(ValueError, match="ok must have shape"):
+        rows.update(["car"], R=torch.eye(3)[None], ok=torch.ones(2))
