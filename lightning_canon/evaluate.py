@@ -12,21 +12,22 @@ training crop padding, resized to the network's crop size, K updated) goes throu
 ``R_cam_cube`` is compared with the ground truth ``R_cam_obj`` (docs/design.md section 10).
 
 The learned frame differs from a dataset's object frame by a fixed rotation per category,
-``R_gt ~ R_pred @ B_c``. Three protocols are reported, each with the plain geodesic error
+``R_gt ~ R_pred @ B_c``. The scoring is :mod:`lightning_canon.eval.protocol`, the one that
+validation during training logs. Three protocols are reported, each with the plain geodesic error
 (``raw``) and the symmetry-aware error (``symmetric``: classes 1, 2, 4 minimise over
 ``R_y(2 pi k / s)`` on the object side, class 0 compares up axes only):
 
 - ``mapped``: ``B_c`` fitted on ``--mapping-from`` (training sequences WITH ground truth;
   chordal mean, symmetry-aware with each image's own class, robust,
-  :func:`~lightning_canon.eval.fit_category_mappings`) and applied to the test predictions. A
+  :func:`~lightning_canon.eval.protocol.fit_mappings`) and applied to the test predictions. A
   test category absent from the mapping set (e.g. the synthetic world's held-out categories)
   uses the mapping pooled over the mapping set's asymmetric (class 1) images
   (``mapping_source = global``): the frame is meant to be shared by all categories. This is
   the headline number.
 - ``unmapped``: the raw predictions, ``B = I``.
-- ``oracle``: per category, the best of the 24 cube rotations chosen ON THE TEST SET (the
-  research code's protocol). It is tuned on the data it scores, so it is an upper bound, always
-  labelled ORACLE and never the headline.
+- ``oracle``: per category, the best of the 24 cube rotations by symmetry-aware Acc@30 (ties
+  broken by the median) chosen ON THE TEST SET (the research code's protocol). It is tuned on
+  the data it scores, so it is an upper bound, always labelled ORACLE and never the headline.
 
 Without ``--mapping-from`` only ``unmapped`` and ``oracle`` are reported, and a warning says
 so. A failed PnP counts as a 180 degree error (a miss at every threshold) and is also reported

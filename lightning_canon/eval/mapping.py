@@ -39,8 +39,9 @@ s_i > 0 fix the rotation about it. A category with one class throughout is fitte
 that class alone.
 
 :func:`oracle_cube_mapping` is the research code's protocol: per category, on the TEST set,
-pick the best of the 24 cube rotations. It is tuned on the data it is scored on, so its
-numbers are an ORACLE and must be reported separately from the train-split mapping.
+pick the best of the 24 cube rotations (by Acc@30, as :mod:`lightning_canon.eval.protocol`).
+It is tuned on the data it is scored on, so its numbers are an ORACLE and must be reported
+separately from the train-split mapping.
 """
 
 from __future__ import annotations
@@ -378,7 +379,8 @@ def oracle_cube_mapping(
     """ORACLE: the cube rotation that best maps predictions to ground truth ON THIS SET.
 
     The research code's protocol: per category, evaluate ``R_pred @ C`` for each of the 24 cube
-    rotations C and keep the one with the lowest median symmetric error (or highest Acc@30).
+    rotations C and keep the one with the highest Acc@30 (the protocol's criterion, see
+    :mod:`lightning_canon.eval.protocol`) or the lowest median symmetric error.
     Because it is tuned on the test set, numbers obtained with it are an upper bound, not a
     transfer result.
 
@@ -386,7 +388,7 @@ def oracle_cube_mapping(
         R_pred: (N, 3, 3) predicted ``R_cam_learned``.
         R_gt: (N, 3, 3) ground-truth ``R_cam_dataset``.
         symmetry: Symmetry class, an int or an (N,) integer tensor.
-        criterion: "median" (ties broken by Acc@30) or "acc30" (ties broken by median).
+        criterion: "acc30" (ties broken by the median) or "median" (ties broken by Acc@30).
 
     Returns:
         An :class:`OracleMapping`.
