@@ -216,16 +216,87 @@ def _count_views(shards: Sequence[str], limit: int | None) -> int | None:
 
 
 # ------------------------------------------------------------------------------- predictions
-def _quiet_batches(dm: Any, shards: Sequence[str]) -> Iterator[dict[str, Any]]:
-    """Evaluation batches of ``shards`` without a warning per skipped sample (the caller reports
-    one line per kind of skip) nor for missing manifests (the caller checked them)."""
+_POSE_KEYS = {  # row key -> (predict_step key, dtype)
+    "R_pred": ("R", "double"),
+    "ok": ("ok", "bool"),
+    "num_inliers": ("num_inliers", "long"),
+    "inlier_ratio": ("inlier_ratio", "double"),
+    "entropy": ("entropy", "double"),
+}
+
+
+def _pose_collector(bar: Any) -> Any:
+    """A callback keeping each predicted batch's poses with its ground truth and names."""
+    import torch
+    from lightning.pytorch import Callback
+
+    from lightning_canon.data import schema
+
+    class PoseCollector(Callback):
+        def __init__(self) -> None:
+            self.rows: dict[str, list] = {k: [] for k in (*_POSE_KEYS, "R_gt", "symmetry", "view")}
+            self.names: dict[str, list[str]] = {"category": [], "sequence_id": []}
+
+        def on_predict_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, *_):
+            B, V = batch[schema.BATCH_IMAGE].shape[:2]  # (B, V, 3, H, W)
+            for key, (name, dtype) in _POSE_KEYS.items():
+                self.rows[key].append(getattr(outputs[name].cpu(), dtype)())
+            self.rows["R_gt"].append(batch[schema.BATCH_R_GT].flatten(0, 1).double().cpu())
+            sym = torch.as_tensor(batch[schema.BATCH_SYMMETRY]).reshape(B).long().cpu()
+            self.rows["symmetry"].append(sym.repeat_interleave(V))
+            self.rows["view"].append(torch.arange(V).repeat(B))
+            for key, field in (
+                ("category", schema.BATCH_CATEGORY),
+                ("sequence_id", schema.BATCH_SEQUENCE),
+            ):
+                self.names[key].extend(str(c) for c in batch[field] for _ in range(V))
+            bar.update(B * V)
+
+    return PoseCollector()
+
+
+def _predict(module: Any, loader: Any, collector: Any) -> None:
+    """``trainer.predict`` on one device, quiet: no skip or manifest warning per sample (the
+    caller reports one line per kind), no Lightning banner; Ctrl-C stays a KeyboardInterrupt."""
+    import logging
+    import signal
+
+    from lightning.pytorch import Trainer
+    from lightning.pytorch.utilities.warnings import PossibleUserWarning
+
     from lightning_canon.data.manifest import ManifestWarning
     from lightning_canon.data.pipeline import CorruptSampleWarning
 
+    device = module.device
+    accelerator = {"cuda": "gpu"}.get(device.type, device.type)
+    devices = [device.index or 0] if device.type == "cuda" else 1
+    loggers = [logging.getLogger(name) for name in ("lightning.pytorch", "lightning.fabric")]
+    levels = [log.level for log in loggers]
+    sigint = signal.getsignal(signal.SIGINT)
     with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", category=CorruptSampleWarning)
-        warnings.filterwarnings("ignore", category=ManifestWarning)
-        yield from dm.eval_dataloader(",".join(shards), with_ground_truth=True, views="all")
+        for category in (CorruptSampleWarning, ManifestWarning, PossibleUserWarning):
+            warnings.filterwarnings("ignore", category=category)
+        warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"lightning\.")
+        try:
+            for log in loggers:
+                log.setLevel(logging.WARNING)
+            trainer = Trainer(
+                accelerator=accelerator,
+                devices=devices,
+                logger=False,
+                callbacks=[collector],
+                enable_checkpointing=False,
+                enable_progress_bar=False,
+                enable_model_summary=False,
+                inference_mode=False,
+            )
+            trainer.predict(module, dataloaders=loader, return_predictions=False)
+        except SystemExit:  # Lightning's answer to Ctrl-C
+            raise KeyboardInterrupt from None
+        finally:
+            signal.signal(signal.SIGINT, sigint)
+            for log, level in zip(loggers, levels, strict=True):
+                log.setLevel(level)
 
 
 def collect_predictions(
@@ -239,6 +310,9 @@ def collect_predictions(
     desc: str = "evaluate",
 ) -> dict[str, Any]:
     """Single-view poses of every view of every group in ``shards``, with the ground truth.
+
+    The poses are ``trainer.predict`` of the checkpoint's module
+    (:meth:`~lightning_canon.training.module.CanonModule.predict_step`) on its device.
 
     Args:
         checkpoint: the loaded model.
@@ -265,10 +339,8 @@ def collect_predictions(
     import torch
     from tqdm.auto import tqdm
 
-    from lightning_canon.data import schema
     from lightning_canon.data.datamodule import SequenceGroupDataModule
 
-    module = checkpoint.module
     dm = SequenceGroupDataModule(
         train_shards=",".join(shards),
         groups_per_batch=batch_size,
@@ -277,22 +349,6 @@ def collect_predictions(
         num_workers=num_workers,
         max_eval_groups=limit,
     )
-    loader = _quiet_batches(dm, shards)
-    rows: dict[str, list] = {
-        k: []
-        for k in (
-            "R_pred",
-            "R_gt",
-            "ok",
-            "symmetry",
-            "num_inliers",
-            "inlier_ratio",
-            "entropy",
-            "view",
-        )
-    }
-    categories: list[str] = []
-    sequences: list[str] = []
     bar = tqdm(
         total=_count_views(shards, limit) if progress else None,
         desc=desc,
@@ -301,41 +357,23 @@ def collect_predictions(
         file=sys.stderr,
         dynamic_ncols=True,
     )
+    collector = _pose_collector(bar)
+    module = checkpoint.module
     try:
-        for batch in loader:
-            images = batch[schema.BATCH_IMAGE]  # (B, V, 3, H, W)
-            B, V = images.shape[:2]
-            pose = module.predict_pose(
-                images.flatten(0, 1).to(module.device),
-                batch[schema.BATCH_K].flatten(0, 1).to(module.device),
-                batch[schema.BATCH_VALID].flatten(0, 1).to(module.device),
-                readout=readout,
-            )
-            rows["R_pred"].append(pose["R"].double().cpu())
-            rows["R_gt"].append(batch[schema.BATCH_R_GT].flatten(0, 1).double())
-            rows["ok"].append(pose["ok"].bool().cpu())
-            sym = torch.as_tensor(batch[schema.BATCH_SYMMETRY]).reshape(B).long()
-            rows["symmetry"].append(sym.repeat_interleave(V))
-            rows["num_inliers"].append(pose["num_inliers"].long().cpu())
-            rows["inlier_ratio"].append(pose["inlier_ratio"].double().cpu())
-            rows["entropy"].append(pose["entropy"].double().cpu())
-            rows["view"].append(torch.arange(V).repeat(B))
-            categories.extend(str(c) for c in batch[schema.BATCH_CATEGORY] for _ in range(V))
-            sequences.extend(str(s) for s in batch[schema.BATCH_SEQUENCE] for _ in range(V))
-            bar.update(B * V)
+        with _module_settings(module, readout=readout):
+            loader = dm.eval_dataloader(",".join(shards), with_ground_truth=True, views="all")
+            _predict(module, loader, collector)
     finally:
         bar.close()
-        loader.close()
-    if not categories:
+    if not collector.names["category"]:
         raise InputError(
             f"no evaluation sample with ground truth could be read from {len(shards)} shard(s) "
             f"({dm.skipped} skipped: {_kinds(dm.skip_counter.by_kind)}); "
             "evaluation shards must hold gt.json members "
             f"(first shard: {shards[0]})"
         )
-    out: dict[str, Any] = {k: torch.cat(v) for k, v in rows.items()}
-    out["category"] = categories
-    out["sequence_id"] = sequences
+    out: dict[str, Any] = {k: torch.cat(v) for k, v in collector.rows.items()}
+    out.update(collector.names)
     out["skipped"] = int(dm.skipped)
     out["skipped_by_kind"] = dm.skip_counter.by_kind
     out["skip_examples"] = dm.skip_counter.examples
@@ -582,17 +620,18 @@ def _untrained_copy(checkpoint: LoadedCheckpoint, seed: int, device: str) -> Loa
 
 
 @contextlib.contextmanager
-def _mask_threshold(module: Any, value: float | None) -> Iterator[float]:
-    """Run with ``module``'s foreground threshold set to ``value`` (None: its own), then restore."""
-    previous = float(module.hparams.mask_threshold)
-    if value is None:
-        yield previous
-        return
-    module.hparams.mask_threshold = float(value)
+def _module_settings(
+    module: Any, mask_threshold: float | None = None, readout: str | None = None
+) -> Iterator[float]:
+    """Run with ``module``'s foreground threshold and readout overridden (None: its own), then
+    restore them; yields the threshold in use."""
+    previous = float(module.hparams.mask_threshold), module.readout
+    module.hparams.mask_threshold = previous[0] if mask_threshold is None else float(mask_threshold)
+    module.readout = readout or previous[1]
     try:
-        yield float(value)
+        yield float(module.hparams.mask_threshold)
     finally:
-        module.hparams.mask_threshold = previous
+        module.hparams.mask_threshold, module.readout = previous
 
 
 def evaluate(
@@ -692,7 +731,7 @@ def evaluate(
         warn.append(f"crop size not found with the checkpoint; using {checkpoint.crop_size}")
 
     # A caller's LoadedCheckpoint (the sweep reuses one across splits) keeps its own threshold.
-    with _mask_threshold(checkpoint.module, mask_threshold) as used_threshold:
+    with _module_settings(checkpoint.module, mask_threshold) as used_threshold:
         mappings = None
         if mapping_shards is not None:
             mp = collect_predictions(

@@ -347,3 +347,22 @@ def test_validation_and_evaluate_score_the_same_predictions(world, monkeypatch):
     assert val["val/oracle_acc30"] == oracle
     assert 0.0 < val["val/acc30"] < 1.0
     assert val["val/pnp_ok"] == pytest.approx(1 - report["pnp_failure_rate"])
+
+
+def test_ctrl_c_during_prediction_is_exit_130_and_leaves_sigint_as_it_was(
+    world, tmp_path, monkeypatch, capsys
+):
+    import signal
+
+    from lightning_canon.training import CanonModule
+
+    def interrupted(self, batch, batch_idx, dataloader_idx=0):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(CanonModule, "predict_step", interrupted)
+    handler = signal.getsignal(signal.SIGINT)
+    ckpt, data = world
+    argv = ["--ckpt", str(ckpt), "--data", str(data), "--out", str(tmp_path / "out")]
+    assert ev.main([*argv, "--no-progress"]) == 130
+    assert _one_line_error(capsys.readouterr().err) == "error: interrupted"
+    assert signal.getsignal(signal.SIGINT) is handler

@@ -338,7 +338,11 @@ class PnPValidation(Callback):
         metrics: dict[str, float] = {}
         views = self._views.gather()
         if views is not None:
-            self._log_agreement(metrics, f"{p}/view_agree30", views, views["agreement"])
+            by_category: dict[str, list[float]] = {}
+            for cat, value in zip(views["category"], views["agreement"].tolist(), strict=True):
+                by_category.setdefault(cat, []).append(value)
+            means = {c: sum(v) / len(v) for c, v in sorted(by_category.items())}
+            self._add_agreement(metrics, f"{p}/view_agree30", means)
         ev, mp, frames = (r.gather() for r in (self._eval, self._mapping, self._frames))
         if ev is None:
             return metrics
@@ -354,11 +358,7 @@ class PnPValidation(Callback):
 
         if frames is not None:
             agreement = frame_agreement(frames["frame"], frames["category"], frames["symmetry"])
-            if agreement:
-                metrics[f"{p}/frame_agree30"] = sum(agreement.values()) / len(agreement)
-                if self.per_category:
-                    for cat, value in agreement.items():
-                        metrics[f"{p}/frame_agree30/{cat}"] = value
+            self._add_agreement(metrics, f"{p}/frame_agree30", agreement)
 
         ev = PosePredictions.of(ev)
         scores = score(ev, mappings, oracle=self.oracle).results
@@ -376,18 +376,13 @@ class PnPValidation(Callback):
             metrics[f"{p}/oracle_acc30"] = scores["oracle"]["symmetric"]["overall"]["acc30"]
         return metrics
 
-    def _log_agreement(
-        self, metrics: dict[str, float], key: str, rows: dict[str, Any], values: Tensor
-    ) -> None:
-        """``key``: the mean over categories of the per-category mean of ``values``."""
-        by_category: dict[str, list[float]] = {}
-        for cat, value in zip(rows["category"], values.tolist(), strict=True):
-            by_category.setdefault(cat, []).append(value)
-        agreement = {c: sum(v) / len(v) for c, v in sorted(by_category.items())}
+    def _add_agreement(self, metrics: dict[str, float], key: str, agreement: dict) -> None:
+        """``key``: the mean of the per-category ``agreement`` (and each, with per_category)."""
+        if not agreement:
+            return
         metrics[key] = sum(agreement.values()) / len(agreement)
         if self.per_category:
-            for cat, value in agreement.items():
-                metrics[f"{key}/{cat}"] = value
+            metrics.update({f"{key}/{cat}": value for cat, value in agreement.items()})
 
     def _finish(self, pl_module: LightningModule, prefix: str | None = None) -> None:
         metrics = self.compute(prefix)
