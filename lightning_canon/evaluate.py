@@ -489,6 +489,8 @@ def _write_outputs(out: Path, report: dict[str, Any], ev: dict[str, Any], errs: 
     report["files"] = files
     protocols = list(report["results"])  # in PROTOCOLS order
 
+    stats = ("count", "median_deg", "acc15", "acc30")
+    header = ["benchmark", "protocol", "error", "scope", *stats, "pnp_failure_rate"]
     rows = []
     for p in protocols:
         for e in ERRORS:
@@ -496,102 +498,32 @@ def _write_outputs(out: Path, report: dict[str, Any], ev: dict[str, Any], errs: 
             scopes = [("overall", res["overall"]), ("category_mean", res["category_mean"])]
             scopes += [(f"symmetry_{s}", v) for s, v in sorted(res["per_symmetry_class"].items())]
             for scope, st in scopes:
-                rows.append(
-                    [
-                        report["benchmark"],
-                        p,
-                        e,
-                        scope,
-                        st["count"],
-                        st["median_deg"],
-                        st["acc15"],
-                        st["acc30"],
-                        report["pnp_failure_rate"],
-                    ]
-                )
-    _write_csv(
-        Path(files["summary_csv"]),
-        [
-            "benchmark",
-            "protocol",
-            "error",
-            "scope",
-            "count",
-            "median_deg",
-            "acc15",
-            "acc30",
-            "pnp_failure_rate",
-        ],
-        rows,
-    )
+                rows.append([report["benchmark"], p, e, scope, *(st[k] for k in stats)])
+                rows[-1].append(report["pnp_failure_rate"])
+    _write_csv(Path(files["summary_csv"]), header, rows)
 
+    about = ("symmetry_class", "num_images", "pnp_failure_rate", "mapping_source")
+    header = ["category", *about, "protocol", "error", *stats[1:]]
     rows = []
     for name, cat in sorted(report["per_category"].items()):
         for p in protocols:
             for e in ERRORS:
                 st = report["results"][p][e]["per_category"][name]
-                rows.append(
-                    [
-                        name,
-                        cat["symmetry_class"],
-                        cat["num_images"],
-                        cat["pnp_failure_rate"],
-                        cat["mapping_source"],
-                        p,
-                        e,
-                        st["median_deg"],
-                        st["acc15"],
-                        st["acc30"],
-                    ]
-                )
-    _write_csv(
-        Path(files["per_category_csv"]),
-        [
-            "category",
-            "symmetry_class",
-            "num_images",
-            "pnp_failure_rate",
-            "mapping_source",
-            "protocol",
-            "error",
-            "median_deg",
-            "acc15",
-            "acc30",
-        ],
-        rows,
-    )
+                rows.append([name, *(cat[k] for k in about), p, e, *(st[k] for k in stats[1:])])
+    _write_csv(Path(files["per_category_csv"]), header, rows)
 
     err_cols = [(p, e) for p in protocols for e in ERRORS]
-    rows = []
-    for i in range(len(ev["category"])):
-        rows.append(
-            [
-                ev["sequence_id"][i],
-                int(ev["view"][i]),
-                ev["category"][i],
-                int(ev["symmetry"][i]),
-                int(bool(ev["ok"][i])),
-                int(ev["num_inliers"][i]),
-                float(ev["inlier_ratio"][i]),
-                float(ev["entropy"][i]),
-            ]
-            + [float(errs[p][e][i]) for p, e in err_cols]
-        )
-    _write_csv(
-        Path(files["per_image_csv"]),
-        [
-            "sequence_id",
-            "view",
-            "category",
-            "symmetry_class",
-            "ok",
-            "num_inliers",
-            "inlier_ratio",
-            "entropy",
-        ]
-        + [f"{p}_{e}_deg" for p, e in err_cols],
-        rows,
-    )
+    columns = {  # column -> one value per image
+        "sequence_id": ev["sequence_id"],
+        "view": ev["view"].tolist(),
+        "category": ev["category"],
+        "symmetry_class": ev["symmetry"].tolist(),
+        "ok": ev["ok"].long().tolist(),
+        **{k: ev[k].tolist() for k in ("num_inliers", "inlier_ratio", "entropy")},
+        **{f"{p}_{e}_deg": errs[p][e].tolist() for p, e in err_cols},
+    }
+    rows = list(zip(*columns.values(), strict=True))
+    _write_csv(Path(files["per_image_csv"]), list(columns), rows)
     _plot(Path(files["plot"]), report)
     Path(files["summary_json"]).write_text(json.dumps(_finite(report), indent=2) + "\n")
     return files
