@@ -166,20 +166,6 @@ def _fit_up_axis(
     return _min_rotation_from_y(b)
 
 
-def _candidate_costs(A_sym: Tensor, cand: Tensor, trim: float, chunk: int = 16) -> Tensor:
-    """Truncated symmetric cost of each candidate B: sum_i min(min_k d(A_i S_k, B), trim).
-
-    Minimising the truncated cost prefers the candidate with most inliers and, among those,
-    the tightest one. Chunked over candidates to bound memory at chunk * N * s matrices.
-    """
-    costs = []
-    for start in range(0, cand.shape[0], chunk):
-        B = cand[start : start + chunk, None, None]  # (c, 1, 1, 3, 3)
-        err = geodesic_deg(A_sym[None], B).min(dim=-1).values  # (c, N)
-        costs.append(err.clamp_max(trim).sum(dim=1))
-    return torch.cat(costs)  # (C,)
-
-
 def convention_mapping(
     R_pred: Tensor,
     R_gt: Tensor,
@@ -228,44 +214,16 @@ def convention_mapping(
     gen = torch.Generator().manual_seed(seed)
     trim = inlier_deg if robust else 360.0  # 360 deg: every sample is an inlier
 
-    if isinstance(classes, Tensor):
-        fit = _fit_mixed(A, classes, trim, iterations, max_candidates, max_score_samples, gen)
-        return fit.to(dtype)
-    symmetry = classes
-
-    if symmetry == 0:
+    if isinstance(classes, int) and classes == 0:
         if not robust:
             b = torch.nn.functional.normalize(A[:, :, 1].sum(dim=0), dim=0)
             return _min_rotation_from_y(b).to(dtype)
         return _fit_up_axis(A, inlier_deg, iterations, max_candidates, gen).to(dtype)
-
-    steps = torch.arange(symmetry, dtype=torch.float64) * (2 * math.pi / symmetry)
-    S = rotation_y(steps)  # (s, 3, 3)
-    A_sym = A[:, None] @ S  # (N, s, 3, 3): B candidates from sample i and element k
-
-    if symmetry == 1 and not robust:
+    if isinstance(classes, int) and classes == 1 and not robust:
         return project_to_so3(A.sum(dim=0)).to(dtype)
-
-    # A_i @ S_k and A_i score the same under the symmetric cost (S is a group), so one
-    # candidate per sample suffices; candidates are scored on a subsample of at most
-    # max_score_samples pairs, the refits below use every pair.
-    cand = A[_candidate_indices(A.shape[0], max_candidates, gen)]  # (C, 3, 3)
-    scored = A_sym[_candidate_indices(A.shape[0], max_score_samples, gen)]  # (N', s, 3, 3)
-    B = cand[int(_candidate_costs(scored, cand, trim).argmin())]
-
-    for _ in range(iterations):
-        err_k = geodesic_deg(A_sym, B)  # (N, s)
-        best_err, best_k = err_k.min(dim=1)
-        inl = best_err < trim
-        if int(inl.sum()) == 0:
-            break
-        chosen = A_sym[torch.arange(A.shape[0]), best_k]  # (N, 3, 3)
-        B_new = project_to_so3(chosen[inl].sum(dim=0))
-        moved = float(geodesic_deg(B_new, B))
-        B = B_new
-        if moved < 1e-9:
-            break
-    return B.to(dtype)
+    classes = torch.full((A.shape[0],), classes) if isinstance(classes, int) else classes
+    fit = _fit_classes(A, classes, trim, iterations, max_candidates, max_score_samples, gen)
+    return fit.to(dtype)
 
 
 def _sample_classes(symmetry: int | Tensor, n: int) -> int | Tensor:
@@ -289,7 +247,7 @@ def _sample_classes(symmetry: int | Tensor, n: int) -> int | Tensor:
     return int(symmetry)
 
 
-def _fit_mixed(
+def _fit_classes(
     A: Tensor,
     classes: Tensor,
     trim: float,
@@ -298,11 +256,11 @@ def _fit_mixed(
     max_score_samples: int,
     gen: torch.Generator,
 ) -> Tensor:
-    """B for samples of different classes, ``B = proj_SO3(M)`` (see the module docstring).
+    """B for samples of classes 1, 2 and 4 (and 0 among them), ``B = proj_SO3(M)``.
 
-    Samples of class 0 are scored and averaged on their up axis ``u_i`` only; the one-sample
-    hypotheses come from the samples of class 1, 2 or 4, which are never absent here (two
-    distinct classes, at most one of them 0).
+    See the module docstring. Samples of class 0 are scored and averaged on their up axis
+    ``u_i`` only; the one-sample hypotheses come from the samples of class 1, 2 or 4, which
+    are never absent here (a single class is not 0, and of two classes at most one is 0).
     """
     n, device = A.shape[0], A.device
     classes = classes.to(device)

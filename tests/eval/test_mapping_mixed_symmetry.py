@@ -1,11 +1,11 @@
 """The convention mapping uses each sample's own symmetry class, in evaluate and in training.
 
 REAL275 labels a mug symmetric about up (class 0) only where its handle is hidden, Omni6DPose
-labels each object: one category can mix classes. Before the per-sample fit, both
-``evaluate._fit_mappings`` and ``PnPValidation`` built ``{category: class}`` from the last
-sample of the category, so the whole category was fitted as class 0 (yaw of B lost) or as
-class 1 (the arbitrary yaw of the symmetric samples averaged into B). The two
-``_fit_mappings`` tests below fail on that code (verified: errors of tens of degrees).
+labels each object: one category can mix classes. Before the per-sample fit, both evaluate
+and ``PnPValidation`` built ``{category: class}`` from the last sample of the category, so
+the whole category was fitted as class 0 (yaw of B lost) or as class 1 (the arbitrary yaw of
+the symmetric samples averaged into B). The two ``test_evaluate_fit_recovers_B_from_mixed_classes``
+cases below fail on that code (verified: errors of tens of degrees).
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ import torch
 
 from lightning_canon import evaluate
 from lightning_canon.eval.mapping import convention_mapping, fit_category_mappings
+from lightning_canon.eval.protocol import PosePredictions, fit_mappings
 from lightning_canon.geometry.rotations import (
     axis_angle_to_matrix,
     geodesic_deg,
@@ -69,7 +70,7 @@ def _mixed_category(
 
 
 def _mapping_set(parts: dict[str, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]) -> dict:
-    """``collect_predictions``-like dict (what ``evaluate._fit_mappings`` reads)."""
+    """``collect_predictions``-like dict (what evaluate fits its mappings on)."""
     cats = [name for name, (Rp, _, _) in parts.items() for _ in range(Rp.shape[0])]
     R_pred = torch.cat([p[0] for p in parts.values()])
     return {
@@ -92,8 +93,9 @@ def test_evaluate_fit_recovers_B_from_mixed_classes(last: int, yaw_deg) -> None:
     B = _planted_B(3)
     mp = _mapping_set({"mug": _mixed_category(B, last=last, yaw_deg=yaw_deg, seed=4 + last)})
     assert set(mp["symmetry"].tolist()) == {0, 1} and int(mp["symmetry"][-1]) == last
-    mappings, _, info = evaluate._fit_mappings(mp, 30.0)
-    assert float(geodesic_deg(mappings["mug"], B)) < 1.0
+    mappings = fit_mappings(PosePredictions.of(mp), 30.0)
+    info = evaluate._mapping_info(mp, mappings, 30.0)
+    assert float(geodesic_deg(mappings.per_category["mug"], B)) < 1.0
     counts = info["categories"]["mug"]["symmetry_counts"]
     assert sum(counts.values()) == 240 and set(counts) == {"0", "1"}
 
@@ -177,7 +179,7 @@ def test_evaluate_and_pnp_validation_fit_the_same_mappings() -> None:
     }
     mp = _mapping_set(parts)
     mp["ok"][::7] = False  # failed PnP, left out of both fits
-    mappings, _, _ = evaluate._fit_mappings(mp, 30.0)
+    mappings = fit_mappings(PosePredictions.of(mp), 30.0).per_category
 
     cb = PnPValidation(inlier_deg=30.0)
     for idx in (0, 1):  # 0 = mapping loader, 1 = evaluation loader (same poses)
