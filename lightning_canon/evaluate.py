@@ -256,8 +256,10 @@ def _pose_collector(bar: Any) -> Any:
 
 
 def _predict(module: Any, loader: Any, collector: Any) -> None:
-    """``trainer.predict`` on one device, quiet: no skip or manifest warning per sample (the
-    caller reports one line per kind), no Lightning banner; Ctrl-C stays a KeyboardInterrupt."""
+    """``trainer.predict`` on the module's device, quiet: no skip or manifest warning per sample
+    (the caller reports one line per kind), no Lightning banner; Ctrl-C stays a
+    KeyboardInterrupt, and the module stays on its device (the trainer's teardown moves it to
+    the CPU) in eval mode."""
     import logging
     import signal
 
@@ -294,6 +296,7 @@ def _predict(module: Any, loader: Any, collector: Any) -> None:
         except SystemExit:  # Lightning's answer to Ctrl-C
             raise KeyboardInterrupt from None
         finally:
+            module.to(device).eval()
             signal.signal(signal.SIGINT, sigint)
             for log, level in zip(loggers, levels, strict=True):
                 log.setLevel(level)

@@ -290,9 +290,11 @@ def test_mask_threshold_leaves_a_callers_checkpoint_as_it_was(world):
     ckpt, data = world
     loaded = ev.load_checkpoint(ckpt)
     before = float(loaded.module.hparams.mask_threshold)
-    report = ev.evaluate(loaded, str(data), progress=False, mask_threshold=0.0)
-    assert report["mask_threshold"] == 0.0
+    readout = loaded.module.readout
+    report = ev.evaluate(loaded, str(data), progress=False, mask_threshold=0.0, readout="argmax")
+    assert report["mask_threshold"] == 0.0 and report["readout"] == "argmax" != readout
     assert float(loaded.module.hparams.mask_threshold) == before
+    assert loaded.module.readout == readout and not loaded.module.training
 
 
 def test_validation_and_evaluate_score_the_same_predictions(world, monkeypatch):
