@@ -79,3 +79,41 @@ def test_gathered_rows_keep_each_field_and_name_in_order():
     assert out["ok"].dtype == torch.float64
     with pytest.raises(ValueError, match="ok must have shape"):
         rows.update(["car"], R=torch.eye(3)[None], ok=torch.ones(2))
+
+
+CASES = ([3, 1], [2, 0], [0, 0])  # rows on rank 0 and rank 1
+
+
+def _gather_on_rank(rank: int, port: int, out: str) -> None:
+    import os
+
+    import torch.distributed as dist
+
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    dist.init_process_group("gloo", rank=rank, world_size=2)
+    try:
+        for case, sizes in enumerate(CASES):
+            rows = GatheredRows({"R": (3, 3), "ok": ()})
+            n = sizes[rank]
+            if n:
+                names = [f"r{rank}_{i}" for i in range(n)]
+                rows.update(names, R=torch.full((n, 3, 3), float(rank)), ok=torch.ones(n))
+            torch.save(rows.gather(), f"{out}.{case}.{rank}")
+    finally:
+        dist.destroy_process_group()
+
+
+def test_gathered_rows_are_the_same_on_every_rank_even_an_empty_one(tmp_path):
+    import torch.multiprocessing as mp
+
+    out = str(tmp_path / "rows")
+    mp.spawn(_gather_on_rank, args=(29431, out), nprocs=2)
+    for case, sizes in enumerate(CASES):
+        expected = [f"r{rank}_{i}" for rank in (0, 1) for i in range(sizes[rank])]
+        for rank in (0, 1):
+            got = torch.load(f"{out}.{case}.{rank}", weights_only=False)
+            if not expected:
+                assert got is None
+                continue
+            assert got["category"] == expected
+            assert got["R"][:, 0, 0].tolist() == [float(n[1]) for n in expected]
