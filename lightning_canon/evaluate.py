@@ -765,8 +765,8 @@ def _parser() -> argparse.ArgumentParser:
         description="Single-view pose accuracy of a checkpoint with the paper's protocol.",
         epilog=(
             "Protocols: 'mapped' (per-category convention mapping fitted on --mapping-from; "
-            "the headline), 'unmapped' (B = I) and 'oracle' (best of 24 cube rotations chosen "
-            "ON THE TEST SET: an upper bound, labelled ORACLE). Errors: 'raw' geodesic and "
+            "the headline), 'unmapped' (B = I) and 'oracle' (best of 24 cube rotations by Acc@30 "
+            "chosen ON THE TEST SET: an upper bound, labelled ORACLE). Errors: 'raw' geodesic and "
             "'symmetric'. Exit codes: 0 done, 2 bad input, 1 internal error."
         ),
     )
@@ -776,35 +776,25 @@ def _parser() -> argparse.ArgumentParser:
         "--data", required=True, help="evaluation shards with ground truth: folder, glob or list"
     )
     parser.add_argument(
-        "--mapping-from",
-        default=None,
-        help="training shards with ground truth for the convention mapping",
+        "--mapping-from", help="training shards with ground truth for the convention mapping"
     )
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument(
         "--split",
-        default=None,
         help="for a --data folder, read <split>-*.tar (default: test, heldout, val, or all)",
     )
     parser.add_argument(
         "--readout",
         choices=("argmax", "expected"),
-        default=None,
         help="3D point per pixel (default: the checkpoint's)",
     )
-    parser.add_argument("--limit", type=int, default=None, help="at most N evaluation groups")
+    parser.add_argument("--limit", type=int, help="at most N evaluation groups")
     parser.add_argument(
-        "--mapping-limit",
-        type=int,
-        default=None,
-        help="at most N mapping groups (default: --limit)",
+        "--mapping-limit", type=int, help="at most N mapping groups (default: --limit)"
     )
     parser.add_argument("--batch-size", type=int, default=8, help="groups per batch")
     parser.add_argument(
-        "--crop-size",
-        type=int,
-        default=None,
-        help="network crop side (default: from the checkpoint's run)",
+        "--crop-size", type=int, help="network crop side (default: from the checkpoint's run)"
     )
     parser.add_argument("--num-workers", type=int, default=0, help="dataloader workers")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
@@ -816,7 +806,6 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--mask-threshold",
         type=float,
-        default=None,
         help="foreground threshold on the mask head (default: the checkpoint's; 0 = every pixel)",
     )
     parser.add_argument(
