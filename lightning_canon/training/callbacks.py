@@ -214,9 +214,7 @@ class PnPValidation(Callback):
         self.oracle = oracle
         self.inlier_deg = inlier_deg
         self.prefix = prefix
-        self._mapping_idx = mapping_dataloader_idx
-        self._eval_idx = eval_dataloader_idx
-        self._views_idx = -1 if frames_dataloader_idx is None else frames_dataloader_idx
+        self._resolve_indices(None)
         self._device = torch.device("cpu")
         self._reset()
         self.last_metrics: dict[str, float] = {}
@@ -235,7 +233,7 @@ class PnPValidation(Callback):
         self._device = getattr(pl_module, "device", None) or torch.device("cpu")
         self._reset()
 
-    def _resolve_indices(self, trainer: Trainer) -> None:
+    def _resolve_indices(self, trainer: Trainer | None) -> None:
         """Use the datamodule's loader names (``val_loader_names``) when it declares them."""
         names = getattr(getattr(trainer, "datamodule", None), "val_loader_names", None)
         if names is None:
