@@ -12,21 +12,22 @@ training crop padding, resized to the network's crop size, K updated) goes throu
 ``R_cam_cube`` is compared with the ground truth ``R_cam_obj`` (docs/design.md section 10).
 
 The learned frame differs from a dataset's object frame by a fixed rotation per category,
-``R_gt ~ R_pred @ B_c``. Three protocols are reported, each with the plain geodesic error
+``R_gt ~ R_pred @ B_c``. The scoring is :mod:`lightning_canon.eval.protocol`, the one that
+validation during training logs. Three protocols are reported, each with the plain geodesic error
 (``raw``) and the symmetry-aware error (``symmetric``: classes 1, 2, 4 minimise over
 ``R_y(2 pi k / s)`` on the object side, class 0 compares up axes only):
 
 - ``mapped``: ``B_c`` fitted on ``--mapping-from`` (training sequences WITH ground truth;
   chordal mean, symmetry-aware with each image's own class, robust,
-  :func:`~lightning_canon.eval.fit_category_mappings`) and applied to the test predictions. A
+  :func:`~lightning_canon.eval.protocol.fit_mappings`) and applied to the test predictions. A
   test category absent from the mapping set (e.g. the synthetic world's held-out categories)
   uses the mapping pooled over the mapping set's asymmetric (class 1) images
   (``mapping_source = global``): the frame is meant to be shared by all categories. This is
   the headline number.
 - ``unmapped``: the raw predictions, ``B = I``.
-- ``oracle``: per category, the best of the 24 cube rotations chosen ON THE TEST SET (the
-  research code's protocol). It is tuned on the data it scores, so it is an upper bound, always
-  labelled ORACLE and never the headline.
+- ``oracle``: per category, the best of the 24 cube rotations by symmetry-aware Acc@30 (ties
+  broken by the median) chosen ON THE TEST SET (the research code's protocol). It is tuned on
+  the data it scores, so it is an upper bound, always labelled ORACLE and never the headline.
 
 Without ``--mapping-from`` only ``unmapped`` and ``oracle`` are reported, and a warning says
 so. A failed PnP counts as a 180 degree error (a miss at every threshold) and is also reported
@@ -77,17 +78,12 @@ from lightning_canon.command_line import (
 )
 
 __all__ = [
-    "ERRORS",
-    "PROTOCOLS",
     "collect_predictions",
     "evaluate",
     "main",
     "resolve_shards",
 ]
 
-PROTOCOLS = ("mapped", "unmapped", "oracle")
-ERRORS = ("raw", "symmetric")
-THRESHOLDS = (15.0, 30.0)
 ORACLE_NOTE = (
     "ORACLE: per category the best of the 24 cube rotations, chosen on the evaluation set "
     "itself; an upper bound, not a transfer result. Report it separately."
@@ -218,16 +214,90 @@ def _count_views(shards: Sequence[str], limit: int | None) -> int | None:
 
 
 # ------------------------------------------------------------------------------- predictions
-def _quiet_batches(dm: Any, shards: Sequence[str]) -> Iterator[dict[str, Any]]:
-    """Evaluation batches of ``shards`` without a warning per skipped sample (the caller reports
-    one line per kind of skip) nor for missing manifests (the caller checked them)."""
+_POSE_KEYS = {  # row key -> (predict_step key, dtype)
+    "R_pred": ("R", "double"),
+    "ok": ("ok", "bool"),
+    "num_inliers": ("num_inliers", "long"),
+    "inlier_ratio": ("inlier_ratio", "double"),
+    "entropy": ("entropy", "double"),
+}
+
+
+def _pose_collector(bar: Any) -> Any:
+    """A callback keeping each predicted batch's poses with its ground truth and names."""
+    import torch
+    from lightning.pytorch import Callback
+
+    from lightning_canon.data import schema
+
+    class PoseCollector(Callback):
+        def __init__(self) -> None:
+            self.rows: dict[str, list] = {k: [] for k in (*_POSE_KEYS, "R_gt", "symmetry", "view")}
+            self.names: dict[str, list[str]] = {"category": [], "sequence_id": []}
+
+        def on_predict_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, *_):
+            B, V = batch[schema.BATCH_IMAGE].shape[:2]  # (B, V, 3, H, W)
+            for key, (name, dtype) in _POSE_KEYS.items():
+                self.rows[key].append(getattr(outputs[name].cpu(), dtype)())
+            self.rows["R_gt"].append(batch[schema.BATCH_R_GT].flatten(0, 1).double().cpu())
+            sym = torch.as_tensor(batch[schema.BATCH_SYMMETRY]).reshape(B).long().cpu()
+            self.rows["symmetry"].append(sym.repeat_interleave(V))
+            self.rows["view"].append(torch.arange(V).repeat(B))
+            for key, field in (
+                ("category", schema.BATCH_CATEGORY),
+                ("sequence_id", schema.BATCH_SEQUENCE),
+            ):
+                self.names[key].extend(str(c) for c in batch[field] for _ in range(V))
+            bar.update(B * V)
+
+    return PoseCollector()
+
+
+def _predict(module: Any, loader: Any, collector: Any) -> None:
+    """``trainer.predict`` on the module's device, quiet: no skip or manifest warning per sample
+    (the caller reports one line per kind), no Lightning banner; Ctrl-C stays a
+    KeyboardInterrupt, and the module stays on its device (the trainer's teardown moves it to
+    the CPU) in eval mode."""
+    import logging
+    import signal
+
+    from lightning.pytorch import Trainer
+    from lightning.pytorch.utilities.warnings import PossibleUserWarning
+
     from lightning_canon.data.manifest import ManifestWarning
     from lightning_canon.data.pipeline import CorruptSampleWarning
 
+    device = module.device
+    accelerator = {"cuda": "gpu"}.get(device.type, device.type)
+    devices = [device.index or 0] if device.type == "cuda" else 1
+    loggers = [logging.getLogger(name) for name in ("lightning.pytorch", "lightning.fabric")]
+    levels = [log.level for log in loggers]
+    sigint = signal.getsignal(signal.SIGINT)
     with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", category=CorruptSampleWarning)
-        warnings.filterwarnings("ignore", category=ManifestWarning)
-        yield from dm.eval_dataloader(",".join(shards), with_ground_truth=True, views="all")
+        for category in (CorruptSampleWarning, ManifestWarning, PossibleUserWarning):
+            warnings.filterwarnings("ignore", category=category)
+        warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"lightning\.")
+        try:
+            for log in loggers:
+                log.setLevel(logging.WARNING)
+            trainer = Trainer(
+                accelerator=accelerator,
+                devices=devices,
+                logger=False,
+                callbacks=[collector],
+                enable_checkpointing=False,
+                enable_progress_bar=False,
+                enable_model_summary=False,
+                inference_mode=False,
+            )
+            trainer.predict(module, dataloaders=loader, return_predictions=False)
+        except SystemExit:  # Lightning's answer to Ctrl-C
+            raise KeyboardInterrupt from None
+        finally:
+            module.to(device).eval()
+            signal.signal(signal.SIGINT, sigint)
+            for log, level in zip(loggers, levels, strict=True):
+                log.setLevel(level)
 
 
 def collect_predictions(
@@ -241,6 +311,9 @@ def collect_predictions(
     desc: str = "evaluate",
 ) -> dict[str, Any]:
     """Single-view poses of every view of every group in ``shards``, with the ground truth.
+
+    The poses are ``trainer.predict`` of the checkpoint's module
+    (:meth:`~lightning_canon.training.module.CanonModule.predict_step`) on its device.
 
     Args:
         checkpoint: the loaded model.
@@ -267,10 +340,8 @@ def collect_predictions(
     import torch
     from tqdm.auto import tqdm
 
-    from lightning_canon.data import schema
     from lightning_canon.data.datamodule import SequenceGroupDataModule
 
-    module = checkpoint.module
     dm = SequenceGroupDataModule(
         train_shards=",".join(shards),
         groups_per_batch=batch_size,
@@ -279,22 +350,6 @@ def collect_predictions(
         num_workers=num_workers,
         max_eval_groups=limit,
     )
-    loader = _quiet_batches(dm, shards)
-    rows: dict[str, list] = {
-        k: []
-        for k in (
-            "R_pred",
-            "R_gt",
-            "ok",
-            "symmetry",
-            "num_inliers",
-            "inlier_ratio",
-            "entropy",
-            "view",
-        )
-    }
-    categories: list[str] = []
-    sequences: list[str] = []
     bar = tqdm(
         total=_count_views(shards, limit) if progress else None,
         desc=desc,
@@ -303,41 +358,23 @@ def collect_predictions(
         file=sys.stderr,
         dynamic_ncols=True,
     )
+    collector = _pose_collector(bar)
+    module = checkpoint.module
     try:
-        for batch in loader:
-            images = batch[schema.BATCH_IMAGE]  # (B, V, 3, H, W)
-            B, V = images.shape[:2]
-            pose = module.predict_pose(
-                images.flatten(0, 1).to(module.device),
-                batch[schema.BATCH_K].flatten(0, 1).to(module.device),
-                batch[schema.BATCH_VALID].flatten(0, 1).to(module.device),
-                readout=readout,
-            )
-            rows["R_pred"].append(pose["R"].double().cpu())
-            rows["R_gt"].append(batch[schema.BATCH_R_GT].flatten(0, 1).double())
-            rows["ok"].append(pose["ok"].bool().cpu())
-            sym = torch.as_tensor(batch[schema.BATCH_SYMMETRY]).reshape(B).long()
-            rows["symmetry"].append(sym.repeat_interleave(V))
-            rows["num_inliers"].append(pose["num_inliers"].long().cpu())
-            rows["inlier_ratio"].append(pose["inlier_ratio"].double().cpu())
-            rows["entropy"].append(pose["entropy"].double().cpu())
-            rows["view"].append(torch.arange(V).repeat(B))
-            categories.extend(str(c) for c in batch[schema.BATCH_CATEGORY] for _ in range(V))
-            sequences.extend(str(s) for s in batch[schema.BATCH_SEQUENCE] for _ in range(V))
-            bar.update(B * V)
+        with _module_settings(module, readout=readout):
+            loader = dm.eval_dataloader(",".join(shards), with_ground_truth=True, views="all")
+            _predict(module, loader, collector)
     finally:
         bar.close()
-        loader.close()
-    if not categories:
+    if not collector.names["category"]:
         raise InputError(
             f"no evaluation sample with ground truth could be read from {len(shards)} shard(s) "
             f"({dm.skipped} skipped: {_kinds(dm.skip_counter.by_kind)}); "
             "evaluation shards must hold gt.json members "
             f"(first shard: {shards[0]})"
         )
-    out: dict[str, Any] = {k: torch.cat(v) for k, v in rows.items()}
-    out["category"] = categories
-    out["sequence_id"] = sequences
+    out: dict[str, Any] = {k: torch.cat(v) for k, v in collector.rows.items()}
+    out.update(collector.names)
     out["skipped"] = int(dm.skipped)
     out["skipped_by_kind"] = dm.skip_counter.by_kind
     out["skip_examples"] = dm.skip_counter.examples
@@ -345,90 +382,35 @@ def collect_predictions(
 
 
 # ----------------------------------------------------------------------------------- metrics
-def _fit_mappings(mp: dict[str, Any], inlier_deg: float) -> tuple[dict, Any, dict[str, Any]]:
+def _mapping_info(mp: dict[str, Any], mappings: Any, inlier_deg: float) -> dict[str, Any]:
+    """The report's ``mapping`` entry: status, counts and each category's fitted B."""
     from collections import Counter
 
-    from lightning_canon.eval import convention_mapping, fit_category_mappings
-
     ok = mp["ok"]
-    cats = [c for c, o in zip(mp["category"], ok.tolist(), strict=True) if o]
     info: dict[str, Any] = {
         "status": "fitted",
         "num_images": int(ok.numel()),
         "num_ok": int(ok.sum()),
         "inlier_deg": inlier_deg,
         "categories": {},
-        "global_B": None,
+        "global_B": None if mappings.global_B is None else mappings.global_B.tolist(),
     }
-    if not cats:
+    if not bool(ok.any()):
         info["status"] = "failed: PnP failed on every mapping image; identity used"
-        return {}, None, info
-    sym = mp["symmetry"].long()
-    mappings = fit_category_mappings(
-        mp["R_pred"], mp["R_gt"], mp["category"], sym, ok=ok, inlier_deg=inlier_deg
-    )
-    R_pred, R_gt = mp["R_pred"][ok], mp["R_gt"][ok]
-    sym_ok = sym[ok]
-    asym = sym_ok == 1
-    global_B = None
-    if bool(asym.any()):
-        global_B = convention_mapping(R_pred[asym], R_gt[asym], 1, inlier_deg=inlier_deg)
-        info["global_B"] = global_B.tolist()
+        return info
+    rows = list(zip(mp["category"], mp["symmetry"].tolist(), ok.tolist(), strict=True))
     for name in sorted(set(mp["category"])):
-        pairs = zip(mp["category"], sym.tolist(), strict=True)
-        counts = Counter(s for c, s in pairs if c == name)
-        B = mappings.get(name)
+        counts = Counter(s for c, s, _ in rows if c == name)
+        B = mappings.per_category.get(name)
         info["categories"][name] = {
             "B": None if B is None else B.tolist(),
             # the most frequent class; symmetry_counts has each sample's class
             "symmetry_class": counts.most_common(1)[0][0],
             "symmetry_counts": {str(s): counts[s] for s in sorted(counts)},
             "num_images": sum(counts.values()),
-            "num_ok": sum(1 for c in cats if c == name),
+            "num_ok": sum(1 for c, _, o in rows if c == name and o),
         }
-    return mappings, global_B, info
-
-
-def _errors(R_gt, R, symmetry, ok) -> dict[str, Any]:
-    import torch
-
-    from lightning_canon.eval import rotation_error_deg, symmetric_rotation_error_deg
-
-    nan = torch.full((R.shape[0],), float("nan"), dtype=torch.float64)
-    raw = torch.where(ok, rotation_error_deg(R_gt, R).double(), nan)
-    sym = torch.where(ok, symmetric_rotation_error_deg(R_gt, R, symmetry).double(), nan)
-    return {"raw": raw, "symmetric": sym}
-
-
-def _oracle_rotations(ev: dict[str, Any]):
-    import torch
-
-    from lightning_canon.eval import oracle_cube_mapping
-
-    R_out = ev["R_pred"].clone()
-    chosen: dict[str, Any] = {}
-    cats = ev["category"]
-    for name in sorted(set(cats)):
-        sel = torch.tensor([c == name for c in cats], dtype=torch.bool)
-        use = sel & ev["ok"]
-        if not bool(use.any()):
-            chosen[name] = {"index": None, "B": None}
-            continue
-        best = oracle_cube_mapping(
-            ev["R_pred"][use], ev["R_gt"][use], ev["symmetry"][use], criterion="median"
-        )
-        R_out[sel] = ev["R_pred"][sel] @ best.B.to(R_out)
-        chosen[name] = {"index": int(best.index), "B": best.B.tolist()}
-    return R_out, chosen
-
-
-def _stats(summary: dict[str, float], group: str) -> dict[str, float]:
-    return {
-        "median_deg": summary[f"{group}/median"],
-        "acc15": summary[f"{group}/acc15"],
-        "acc30": summary[f"{group}/acc30"],
-        "count": int(summary[f"{group}/count"]),
-    }
+    return info
 
 
 def _finite(value: Any) -> Any:
@@ -495,6 +477,8 @@ def _plot(path: Path, report: dict[str, Any]) -> None:
 
 
 def _write_outputs(out: Path, report: dict[str, Any], ev: dict[str, Any], errs: dict) -> dict:
+    from lightning_canon.eval.protocol import ERRORS
+
     out.mkdir(parents=True, exist_ok=True)
     files = {
         "summary_json": str(out / "summary.json"),
@@ -504,8 +488,10 @@ def _write_outputs(out: Path, report: dict[str, Any], ev: dict[str, Any], errs: 
         "plot": str(out / "accuracy_by_symmetry.png"),
     }
     report["files"] = files
-    protocols = [p for p in PROTOCOLS if p in report["results"]]
+    protocols = list(report["results"])  # in PROTOCOLS order
 
+    stats = ("count", "median_deg", "acc15", "acc30")
+    header = ["benchmark", "protocol", "error", "scope", *stats, "pnp_failure_rate"]
     rows = []
     for p in protocols:
         for e in ERRORS:
@@ -513,102 +499,32 @@ def _write_outputs(out: Path, report: dict[str, Any], ev: dict[str, Any], errs: 
             scopes = [("overall", res["overall"]), ("category_mean", res["category_mean"])]
             scopes += [(f"symmetry_{s}", v) for s, v in sorted(res["per_symmetry_class"].items())]
             for scope, st in scopes:
-                rows.append(
-                    [
-                        report["benchmark"],
-                        p,
-                        e,
-                        scope,
-                        st["count"],
-                        st["median_deg"],
-                        st["acc15"],
-                        st["acc30"],
-                        report["pnp_failure_rate"],
-                    ]
-                )
-    _write_csv(
-        Path(files["summary_csv"]),
-        [
-            "benchmark",
-            "protocol",
-            "error",
-            "scope",
-            "count",
-            "median_deg",
-            "acc15",
-            "acc30",
-            "pnp_failure_rate",
-        ],
-        rows,
-    )
+                rows.append([report["benchmark"], p, e, scope, *(st[k] for k in stats)])
+                rows[-1].append(report["pnp_failure_rate"])
+    _write_csv(Path(files["summary_csv"]), header, rows)
 
+    about = ("symmetry_class", "num_images", "pnp_failure_rate", "mapping_source")
+    header = ["category", *about, "protocol", "error", *stats[1:]]
     rows = []
     for name, cat in sorted(report["per_category"].items()):
         for p in protocols:
             for e in ERRORS:
                 st = report["results"][p][e]["per_category"][name]
-                rows.append(
-                    [
-                        name,
-                        cat["symmetry_class"],
-                        cat["num_images"],
-                        cat["pnp_failure_rate"],
-                        cat["mapping_source"],
-                        p,
-                        e,
-                        st["median_deg"],
-                        st["acc15"],
-                        st["acc30"],
-                    ]
-                )
-    _write_csv(
-        Path(files["per_category_csv"]),
-        [
-            "category",
-            "symmetry_class",
-            "num_images",
-            "pnp_failure_rate",
-            "mapping_source",
-            "protocol",
-            "error",
-            "median_deg",
-            "acc15",
-            "acc30",
-        ],
-        rows,
-    )
+                rows.append([name, *(cat[k] for k in about), p, e, *(st[k] for k in stats[1:])])
+    _write_csv(Path(files["per_category_csv"]), header, rows)
 
     err_cols = [(p, e) for p in protocols for e in ERRORS]
-    rows = []
-    for i in range(len(ev["category"])):
-        rows.append(
-            [
-                ev["sequence_id"][i],
-                int(ev["view"][i]),
-                ev["category"][i],
-                int(ev["symmetry"][i]),
-                int(bool(ev["ok"][i])),
-                int(ev["num_inliers"][i]),
-                float(ev["inlier_ratio"][i]),
-                float(ev["entropy"][i]),
-            ]
-            + [float(errs[p][e][i]) for p, e in err_cols]
-        )
-    _write_csv(
-        Path(files["per_image_csv"]),
-        [
-            "sequence_id",
-            "view",
-            "category",
-            "symmetry_class",
-            "ok",
-            "num_inliers",
-            "inlier_ratio",
-            "entropy",
-        ]
-        + [f"{p}_{e}_deg" for p, e in err_cols],
-        rows,
-    )
+    columns = {  # column -> one value per image
+        "sequence_id": ev["sequence_id"],
+        "view": ev["view"].tolist(),
+        "category": ev["category"],
+        "symmetry_class": ev["symmetry"].tolist(),
+        "ok": ev["ok"].long().tolist(),
+        **{k: ev[k].tolist() for k in ("num_inliers", "inlier_ratio", "entropy")},
+        **{f"{p}_{e}_deg": errs[p][e].tolist() for p, e in err_cols},
+    }
+    rows = list(zip(*columns.values(), strict=True))
+    _write_csv(Path(files["per_image_csv"]), list(columns), rows)
     _plot(Path(files["plot"]), report)
     Path(files["summary_json"]).write_text(json.dumps(_finite(report), indent=2) + "\n")
     return files
@@ -637,17 +553,18 @@ def _untrained_copy(checkpoint: LoadedCheckpoint, seed: int, device: str) -> Loa
 
 
 @contextlib.contextmanager
-def _mask_threshold(module: Any, value: float | None) -> Iterator[float]:
-    """Run with ``module``'s foreground threshold set to ``value`` (None: its own), then restore."""
-    previous = float(module.hparams.mask_threshold)
-    if value is None:
-        yield previous
-        return
-    module.hparams.mask_threshold = float(value)
+def _module_settings(
+    module: Any, mask_threshold: float | None = None, readout: str | None = None
+) -> Iterator[float]:
+    """Run with ``module``'s foreground threshold and readout overridden (None: its own), then
+    restore them; yields the threshold in use."""
+    previous = float(module.hparams.mask_threshold), module.readout
+    module.hparams.mask_threshold = previous[0] if mask_threshold is None else float(mask_threshold)
+    module.readout = readout or previous[1]
     try:
-        yield float(value)
+        yield float(module.hparams.mask_threshold)
     finally:
-        module.hparams.mask_threshold = previous
+        module.hparams.mask_threshold, module.readout = previous
 
 
 def evaluate(
@@ -709,7 +626,7 @@ def evaluate(
     """
     import torch
 
-    from lightning_canon.eval import apply_category_mappings, summarize
+    from lightning_canon.eval import protocol
 
     if readout is not None and readout not in ("argmax", "expected"):
         raise InputError(f"--readout must be 'argmax' or 'expected', got {readout!r}")
@@ -747,9 +664,8 @@ def evaluate(
         warn.append(checkpoint.crop_warning)
 
     # A caller's LoadedCheckpoint (the sweep reuses one across splits) keeps its own threshold.
-    with _mask_threshold(checkpoint.module, mask_threshold) as used_threshold:
-        mappings: dict[str, Any] = {}
-        global_B = None
+    with _module_settings(checkpoint.module, mask_threshold) as used_threshold:
+        mappings = None
         if mapping_shards is not None:
             mp = collect_predictions(
                 checkpoint,
@@ -761,7 +677,8 @@ def evaluate(
                 progress,
                 desc="mapping set",
             )
-            mappings, global_B, mapping_info = _fit_mappings(mp, inlier_deg)
+            mappings = protocol.fit_mappings(protocol.PosePredictions.of(mp), inlier_deg)
+            mapping_info = _mapping_info(mp, mappings, inlier_deg)
             mapping_info["shards"] = mapping_shards
             mapping_info["skipped_samples"] = int(mp["skipped"])
             if not mapping_info["status"].startswith("fitted"):
@@ -784,48 +701,23 @@ def evaluate(
     for line in notices:  # unchecked shards, and one line per kind of skip and set
         print(f"WARNING: {line}", file=sys.stderr)
     warn += notices
-    cats = ev["category"]
-    ok = ev["ok"]
-    eye = torch.eye(3, dtype=torch.float64)
-    sources: dict[str, str] = {}
-    for name in sorted(set(cats)):
-        sources[name] = (
-            "category" if name in mappings else "global" if global_B is not None else "identity"
-        )
-    rotations = {"unmapped": ev["R_pred"]}
-    if mapping_shards is not None:
-        fallback = global_B if global_B is not None else eye
-        rotations["mapped"] = apply_category_mappings(
-            ev["R_pred"], cats, mappings, default=fallback.double()
-        )
-    rotations["oracle"], oracle_choice = _oracle_rotations(ev)
-
-    errs = {
-        p: _errors(ev["R_gt"], rotations[p], ev["symmetry"], ok)
-        for p in PROTOCOLS
-        if p in rotations
+    preds = protocol.PosePredictions.of(ev)
+    scores = protocol.score(preds, mappings)
+    sources = {} if mappings is None else protocol.mapping_sources(preds.category, mappings)
+    oracle_choice = {
+        name: {"index": None, "B": None}
+        if best is None
+        else {"index": int(best.index), "B": best.B.tolist()}
+        for name, best in scores.oracle.items()
     }
-    sym_labels = [str(int(s)) for s in ev["symmetry"].tolist()]
-    results: dict[str, Any] = {}
-    for p, by_error in errs.items():
-        results[p] = {}
-        for e, values in by_error.items():
-            summary = summarize(values, cats, THRESHOLDS)
-            per_sym = summarize(values, sym_labels, THRESHOLDS)
-            results[p][e] = {
-                "overall": _stats(summary, "overall"),
-                "category_mean": _stats(summary, "category_mean"),
-                "per_category": {c: _stats(summary, c) for c in sorted(set(cats))},
-                "per_symmetry_class": {s: _stats(per_sym, s) for s in sorted(set(sym_labels))},
-            }
     per_category = {}
-    for name in sorted(set(cats)):
-        sel = torch.tensor([c == name for c in cats], dtype=torch.bool)
+    for name in sorted(set(preds.category)):
+        sel = torch.tensor([c == name for c in preds.category], dtype=torch.bool)
         per_category[name] = {
-            "symmetry_class": int(ev["symmetry"][sel][0]),
+            "symmetry_class": int(preds.symmetry[sel][0]),
             "num_images": int(sel.sum()),
-            "pnp_failure_rate": float(1.0 - ok[sel].double().mean()),
-            "mapping_source": sources[name] if mapping_shards is not None else "absent",
+            "pnp_failure_rate": float(1.0 - preds.ok[sel].double().mean()),
+            "mapping_source": sources.get(name, "absent"),
             "oracle_cube_rotation": oracle_choice[name]["index"],
         }
     report: dict[str, Any] = {
@@ -841,19 +733,19 @@ def evaluate(
         "mapping_from": None if mapping_from is None else str(mapping_from),
         "mapping": mapping_info,
         "headline_protocol": "mapped" if mapping_shards is not None else "unmapped",
-        "num_images": len(cats),
-        "pnp_failure_rate": float(1.0 - ok.double().mean()),
+        "num_images": len(preds.category),
+        "pnp_failure_rate": float(1.0 - preds.ok.double().mean()),
         "skipped_samples": int(ev["skipped"]),
         "skipped": skipped,
-        "thresholds_deg": list(THRESHOLDS),
+        "thresholds_deg": list(protocol.THRESHOLDS),
         "oracle_note": ORACLE_NOTE,
         "oracle_choice": oracle_choice,
-        "results": results,
+        "results": scores.results,
         "per_category": per_category,
         "warnings": warn,
     }
     if out is not None:
-        _write_outputs(Path(out), report, ev, errs)
+        _write_outputs(Path(out), report, ev, scores.errors)
     return _finite(report)
 
 
@@ -871,8 +763,8 @@ def _parser() -> argparse.ArgumentParser:
         description="Single-view pose accuracy of a checkpoint with the paper's protocol.",
         epilog=(
             "Protocols: 'mapped' (per-category convention mapping fitted on --mapping-from; "
-            "the headline), 'unmapped' (B = I) and 'oracle' (best of 24 cube rotations chosen "
-            "ON THE TEST SET: an upper bound, labelled ORACLE). Errors: 'raw' geodesic and "
+            "the headline), 'unmapped' (B = I) and 'oracle' (best of 24 cube rotations by Acc@30 "
+            "chosen ON THE TEST SET: an upper bound, labelled ORACLE). Errors: 'raw' geodesic and "
             "'symmetric'. Exit codes: 0 done, 2 bad input, 1 internal error."
         ),
     )
@@ -882,35 +774,25 @@ def _parser() -> argparse.ArgumentParser:
         "--data", required=True, help="evaluation shards with ground truth: folder, glob or list"
     )
     parser.add_argument(
-        "--mapping-from",
-        default=None,
-        help="training shards with ground truth for the convention mapping",
+        "--mapping-from", help="training shards with ground truth for the convention mapping"
     )
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument(
         "--split",
-        default=None,
         help="for a --data folder, read <split>-*.tar (default: test, heldout, val, or all)",
     )
     parser.add_argument(
         "--readout",
         choices=("argmax", "expected"),
-        default=None,
         help="3D point per pixel (default: the checkpoint's)",
     )
-    parser.add_argument("--limit", type=int, default=None, help="at most N evaluation groups")
+    parser.add_argument("--limit", type=int, help="at most N evaluation groups")
     parser.add_argument(
-        "--mapping-limit",
-        type=int,
-        default=None,
-        help="at most N mapping groups (default: --limit)",
+        "--mapping-limit", type=int, help="at most N mapping groups (default: --limit)"
     )
     parser.add_argument("--batch-size", type=int, default=8, help="groups per batch")
     parser.add_argument(
-        "--crop-size",
-        type=int,
-        default=None,
-        help="network crop side (default: from the checkpoint's run)",
+        "--crop-size", type=int, help="network crop side (default: from the checkpoint's run)"
     )
     parser.add_argument("--num-workers", type=int, default=0, help="dataloader workers")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
@@ -922,7 +804,6 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--mask-threshold",
         type=float,
-        default=None,
         help="foreground threshold on the mask head (default: the checkpoint's; 0 = every pixel)",
     )
     parser.add_argument(
@@ -948,17 +829,14 @@ def _print_summary(report: dict[str, Any]) -> None:
             kinds = f" ({_kinds(rec['by_kind'])})" if rec["total"] else ""
             parts.append(f"{label} {rec['total']}{kinds}")
     print(f"  skipped samples: {'; '.join(parts)}")
-    for p in PROTOCOLS:
-        if p not in report["results"]:
-            continue
+
+    def fmt(v):
+        return "nan" if v is None else f"{v:.3f}"
+
+    for p, by_error in report["results"].items():  # in PROTOCOLS order
         label = "ORACLE" if p == "oracle" else p
-        for e in ERRORS:
-            o = report["results"][p][e]["overall"]
-            c = report["results"][p][e]["category_mean"]
-
-            def fmt(v):
-                return "nan" if v is None else f"{v:.3f}"
-
+        for e, stats in by_error.items():
+            o, c = stats["overall"], stats["category_mean"]
             print(
                 f"  {label:>8} {e:>9}: median {fmt(o['median_deg'])} deg, Acc@15 "
                 f"{fmt(o['acc15'])}, Acc@30 {fmt(o['acc30'])} | category mean Acc@30 "
