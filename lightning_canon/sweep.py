@@ -163,17 +163,20 @@ def _yaml_files(folder: Path) -> list[Path]:
 
 
 def _load_yaml(path: Path) -> dict[str, Any]:
+    """The config file with the ``base:`` chain it names merged under it."""
     import yaml
 
+    from lightning_canon.config_files import ConfigBaseError, config_stack, read_config
+
+    merged: dict[str, Any] = {}
     try:
-        loaded = yaml.safe_load(path.read_text())
+        for file in config_stack(path):
+            merged = _merge(merged, read_config(file)[0])
+    except ConfigBaseError as exn:
+        raise SweepError(str(exn)) from None
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as exn:
         raise SweepError(f"cannot read config {path}: {' '.join(str(exn).split())}") from None
-    if loaded is None:
-        return {}
-    if not isinstance(loaded, dict):
-        raise SweepError(f"config {path} is not a mapping")
-    return loaded
+    return merged
 
 
 def _merge(base: dict[str, Any], diff: dict[str, Any]) -> dict[str, Any]:

@@ -13,7 +13,8 @@ import yaml
 from lightning_canon.training.cli import main
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-BASES = sorted(p.name for p in CONFIGS.glob("*.yaml"))  # full configs: demo, paper, study
+BASES = sorted(p.name for p in CONFIGS.glob("*.yaml"))  # full configs: base, demo, paper, study
+RUNS = ("demo.yaml", "paper.yaml", "study.yaml")  # diffs over base.yaml
 SWEEPS = sorted(CONFIGS.glob("sweeps/*.yaml"))  # W&B sweep specs, not LightningCLI configs
 DIFFS = sorted(
     str(p.relative_to(CONFIGS))
@@ -65,6 +66,76 @@ def test_base_parses_fully_resolved(base):
     M = 6 * model["n_per_edge"] ** 2 - 12 * model["n_per_edge"] + 8
     assert model["net"]["init_args"]["num_vertices"] == M
     assert cfg["trainer"]["gradient_clip_val"] == 1.0
+
+
+# Key values of each run, as they resolved when the runs were whole files of their own.
+PINNED = {
+    "demo.yaml": {
+        "trainer": ("cpu", 1, "32-true", 2000, -1, 1, True, ["demo", "demo"], 10),
+        "model": ("ConvBackbone", "batch", 32, 0, 6, 200, 4e-3, 20, True, "expected"),
+        "data": ("data/synthetic_demo/train-*.tar", 64, 256, 1, 3200, 100000, False, 160),
+    },
+    "study.yaml": {
+        "trainer": ("cpu", 1, "32-true", 2000, -1, 4, False, ["study"], 4),
+        "model": ("ConvBackbone", "batch", 32, 0, 6, 200, 4e-3, 20, True, "expected"),
+        "data": ("data/synthetic_study/train-*.tar", 64, 256, 1, 2000, 100000, False, 160),
+    },
+    "paper.yaml": {
+        "trainer": ("gpu", 4, "bf16-mixed", -1, 15, 1, None, ["paper", "paper"], 10),
+        "model": ("DINOv3Backbone", "group", 512, 6, 14, 1000, 1e-4, 0, False, "argmax"),
+        "data": ("/u/train-*.tar", 256, 1024, 8, 160000, 7500, True, None),
+    },
+}
+
+
+@pytest.mark.parametrize("run", RUNS)
+def test_runs_are_diffs_over_the_base_and_resolve_as_pinned(run, monkeypatch):
+    monkeypatch.setenv("UCO3D_SHARDS", "/u")
+    assert (CONFIGS / run).read_text().count("\nbase: base.yaml\n") == 1
+    cfg = resolved(run)
+    trainer, model, data = cfg["trainer"], cfg["model"]["init_args"], cfg["data"]["init_args"]
+    net = model["net"]["init_args"]
+    assert (
+        trainer["accelerator"],
+        trainer["devices"],
+        trainer["precision"],
+        trainer["max_steps"],
+        trainer["max_epochs"],
+        trainer["check_val_every_n_epoch"],
+        trainer["enable_model_summary"],
+        [logger["init_args"]["name"] for logger in trainer["logger"]],
+        len(trainer["callbacks"]),
+    ) == PINNED[run]["trainer"]
+    assert (
+        net["backbone"]["class_path"].rsplit(".", 1)[1],
+        net["norm"],
+        net["decoder_channels"] if run != "paper.yaml" else net["embed_dim"],
+        net["mesh_depth"],
+        model["n_per_edge"],
+        model["aligner"]["init_args"]["start_step"],
+        model["lr"],
+        model["warmup_steps"],
+        model["fused_optimizer"],
+        model["readout"],
+    ) == PINNED[run]["model"]
+    assert (
+        data["train_shards"],
+        data["crop_size"],
+        data["num_points"],
+        data["num_workers"],
+        data["epoch_groups"],
+        data["geometric_aug_start_step"],
+        data["photometric_aug"],
+        data["max_eval_groups"],
+    ) == PINNED[run]["data"]
+    # Shared by every run, stated once in base.yaml.
+    schedule = trainer["callbacks"][0]
+    assert schedule["class_path"].endswith("TemperatureSchedule")
+    assert schedule["init_args"]["values"] == [0.2, 0.17, 0.13, 0.1] and model["tau"] == 0.2
+    assert trainer["gradient_clip_val"] == 1.0 and trainer["num_sanity_val_steps"] == 0
+    assert model["mesh"] == "cube" and model["mask_other_weight"] == 0.1
+    assert data["views_per_group"] == 4 and data["groups_per_batch"] == 8
+    assert (trainer["plugins"] is None) == (run == "study.yaml")
 
 
 def test_paper_base_matches_the_paper():

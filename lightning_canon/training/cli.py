@@ -8,6 +8,11 @@ Usage::
     python train.py fit --config configs/demo.yaml --ckpt_path <last.ckpt>   # resume
     python train.py fit --config configs/demo.yaml --print_config            # resolved run
 
+A config file may be a diff over another: a top-level line ``base: base.yaml`` (relative to the
+file's folder) stacks that base first, as if it were the ``--config`` before
+(:mod:`lightning_canon.config_files`); ``configs/demo.yaml``, ``paper.yaml`` and ``study.yaml``
+are such diffs over ``configs/base.yaml``.
+
 Configs are parsed in jsonargparse's ``omegaconf+`` mode: ``${...}`` interpolations (and
 ``${oc.env:VAR}``) are resolved after all ``--config`` files and command-line overrides are
 merged, so an ablation file can change a value that the base interpolates. Every run folder
@@ -30,13 +35,18 @@ import pickle
 import sys
 import zipfile
 from collections.abc import Sequence
+from contextvars import ContextVar
 from pathlib import Path
 from typing import Any, NoReturn
 
+import lightning.pytorch as pl
+import yaml
+from jsonargparse import ActionConfigFile
 from lightning.pytorch import LightningDataModule
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
 from lightning_canon import allowlist
+from lightning_canon.config_files import ConfigBaseError, config_stack, without_base_line
 from lightning_canon.training.module import CanonModule
 from lightning_canon.training.run_folder import claim_run_folder
 
@@ -44,6 +54,7 @@ __all__ = [
     "SUBCOMMANDS",
     "CanonArgumentParser",
     "CanonCLI",
+    "ConfigFileWithBase",
     "UnusableCheckpointError",
     "main",
     "run",
@@ -60,8 +71,42 @@ def parser_kwargs() -> dict[str, Any]:
     return kwargs
 
 
+# Set while ConfigFileWithBase applies a file whose base it has applied already.
+_dropping_base_line: ContextVar[bool] = ContextVar("dropping_base_line", default=False)
+
+
+class ConfigFileWithBase(ActionConfigFile):
+    """``--config FILE``: the ``base:`` chain of FILE first, then FILE (see ``config_files``).
+
+    Every file of the chain is applied as its own ``--config`` would be (paths inside it
+    relative to its folder, the same merging onto what came before), without its ``base:`` line.
+    """
+
+    def __call__(self, parser, cfg, values, option_string=None):  # noqa: D102
+        try:
+            stack = config_stack(values) if Path(str(values)).is_file() else None
+        except (ConfigBaseError, OSError, UnicodeDecodeError, ValueError) as exn:
+            raise TypeError(f'Parser key "{self.dest}": {exn}') from None
+        if stack is None or len(stack) == 1:
+            super().__call__(parser, cfg, values, option_string)
+            return
+        token = _dropping_base_line.set(True)
+        try:
+            for path in stack:
+                self.apply_config(parser, cfg, self.dest, str(path))
+        finally:
+            _dropping_base_line.reset(token)
+
+
 class CanonArgumentParser(LightningArgumentParser):
     """The CLI's parser: a usage error, a name refused by the allow-list included, is one line."""
+
+    def parse_string(self, content: str, *args: Any, **kwargs: Any):  # noqa: D102
+        if _dropping_base_line.get():
+            content = without_base_line(content)
+            if yaml.safe_load(content) is None:  # a diff that only names its base
+                content = "{}"
+        return super().parse_string(content, *args, **kwargs)
 
     def error(self, message: str, ex: Exception | None = None) -> NoReturn:  # noqa: D102
         name = allowlist.refused_import(message) if self.exit_on_error else None
@@ -117,6 +162,19 @@ class CanonCLI(LightningCLI):
         except (allowlist.NotAllowedError, UnusableCheckpointError) as exn:
             print(f"error: {exn}", file=sys.stderr)
             raise SystemExit(2) from None
+
+    def init_parser(self, **kwargs: Any) -> LightningArgumentParser:
+        """LightningCLI's parser, whose ``--config`` files may name a ``base:``."""
+        kwargs.setdefault("dump_header", [f"lightning.pytorch=={pl.__version__}"])
+        parser = self.parser_class(**kwargs)
+        parser.add_argument(
+            "-c",
+            "--config",
+            action=ConfigFileWithBase,
+            help="Path to a configuration file in json or yaml format; a top-level 'base: "
+            "<file>' in it (relative to its folder) is applied first.",
+        )
+        return parser
 
     def parse_arguments(self, parser: LightningArgumentParser, args: Any) -> None:
         super().parse_arguments(parser, args)
