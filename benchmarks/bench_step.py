@@ -22,6 +22,7 @@ thread by default, so that CPU time equals the single-core time however loaded t
 
 from __future__ import annotations
 
+import functools
 import importlib
 import statistics
 import time
@@ -30,7 +31,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import yaml
 from torch.utils.flop_counter import FlopCounterMode
 
 DEMO_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "demo.yaml"
@@ -58,15 +58,40 @@ def instantiate(node: Any) -> Any:
 
 
 def load_config(path: str | Path = DEMO_CONFIG) -> dict[str, Any]:
-    """Parse a training config (YAML) into a dict."""
-    with open(path) as f:
-        return yaml.safe_load(f)
+    """Parse a training config (YAML) into a dict, with the ``base:`` chain it names under it.
+
+    Sections merge key by key, lists are replaced and so is a class whose ``class_path``
+    changes, as jsonargparse does (enough for the ``model`` and ``data`` sections used here;
+    ``train.py fit --print_config`` gives the exact resolved run).
+    """
+    from lightning_canon.config_files import config_stack, read_config
+
+    def merge(base: dict[str, Any], diff: dict[str, Any]) -> dict[str, Any]:
+        merged = dict(base)
+        for key, value in diff.items():
+            old = merged.get(key)
+            both = isinstance(value, dict) and isinstance(old, dict)
+            both = both and value.get("class_path", old.get("class_path")) == old.get("class_path")
+            merged[key] = merge(old, value) if both else value
+        return merged
+
+    config: dict[str, Any] = {}
+    for file in config_stack(path):
+        config = merge(config, read_config(file)[0])
+    return config
 
 
 def build_module(config: dict[str, Any], **model_overrides: Any) -> torch.nn.Module:
     """The config's ``CanonModule`` (random initialisation), ``model.init_args`` overridden."""
     model = dict(config["model"])
     model["init_args"] = {**model["init_args"], **model_overrides}
+    net = model["init_args"].get("net")
+    if isinstance(net, dict) and "class_path" in net:
+        # As under train.py: the module calls the network's class with its mesh's num_vertices.
+        module, name = net["class_path"].rsplit(".", 1)
+        cls = getattr(importlib.import_module(module), name)
+        net_args = instantiate(net.get("init_args") or {})
+        model["init_args"]["net"] = functools.partial(cls, **net_args)
     return instantiate(model)
 
 

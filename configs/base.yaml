@@ -74,7 +74,6 @@ model:
             convs_per_stage: 1
             norm: batch              # BatchNorm: a small CNN from scratch learns far faster
         norm: batch                  # (the paper's ViT neck uses GroupNorm, the default)
-        num_vertices: 152
         decoder_channels: 32         # the neck dominates the network: 32 channels, about 1.3x faster steps
         pool_scales: [1, 2]
         pyramid: native

@@ -65,7 +65,6 @@ model:
             lora_targets: [q_proj, v_proj]
             freeze: true
         norm: group
-        num_vertices: 1016
         decoder_channels: 512
         pool_scales: [1, 2, 3, 6]
         pyramid: vit

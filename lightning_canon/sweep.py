@@ -13,7 +13,7 @@ Rows (docs/study.md):
   ``no_alignment``, ``k2``, ``k1``), named after the file;
 - one row per ``*.yaml`` diff in ``--mesh-dir`` (default: the folder named after the base,
   ``configs/study/``: ``mesh_n6``, ``mesh_n10``, ``mesh_n14``). A diff that changes nothing in
-  the base (``mesh_n10`` on ``configs/study.yaml``) is not trained again: it reuses ``full``.
+  the base (``mesh_n6`` on ``configs/study.yaml``) is not trained again: it reuses ``full``.
 
 Each row is one subprocess::
 
@@ -180,11 +180,17 @@ def _load_yaml(path: Path) -> dict[str, Any]:
 
 
 def _merge(base: dict[str, Any], diff: dict[str, Any]) -> dict[str, Any]:
-    """Nested dicts merge key by key; anything else (lists included) is replaced."""
+    """Nested dicts merge key by key; anything else (lists included) is replaced, and so is a
+    class whose ``class_path`` the diff changes (jsonargparse drops its old ``init_args``)."""
     merged = dict(base)
     for key, value in diff.items():
-        if isinstance(value, dict) and isinstance(merged.get(key), dict):
-            merged[key] = _merge(merged[key], value)
+        old = merged.get(key)
+        if (
+            isinstance(value, dict)
+            and isinstance(old, dict)
+            and value.get("class_path", old.get("class_path")) == old.get("class_path")
+        ):
+            merged[key] = _merge(old, value)
         else:
             merged[key] = value
     return merged

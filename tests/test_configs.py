@@ -62,9 +62,8 @@ def test_there_are_configs_to_check():
 def test_base_parses_fully_resolved(base):
     cfg = resolved(base)
     assert "${" not in yaml.safe_dump(cfg)
-    model = cfg["model"]["init_args"]
-    M = 6 * model["n_per_edge"] ** 2 - 12 * model["n_per_edge"] + 8
-    assert model["net"]["init_args"]["num_vertices"] == M
+    # The network's vertex count is the mesh's, which the module passes: no config states it.
+    assert "num_vertices" not in cfg["model"]["init_args"]["net"]["init_args"]
     assert cfg["trainer"]["gradient_clip_val"] == 1.0
 
 
@@ -141,7 +140,7 @@ def test_runs_are_diffs_over_the_base_and_resolve_as_pinned(run, monkeypatch):
 def test_paper_base_matches_the_paper():
     cfg = resolved("paper.yaml")
     model, data, trainer = cfg["model"]["init_args"], cfg["data"]["init_args"], cfg["trainer"]
-    assert model["n_per_edge"] == 14 and model["net"]["init_args"]["num_vertices"] == 1016
+    assert model["n_per_edge"] == 14 and model["mesh"] == "cube"  # M = 1016
     backbone = model["net"]["init_args"]["backbone"]
     assert backbone["class_path"].endswith("DINOv3Backbone")
     assert backbone["init_args"]["weights"] == "/path/to/dinov3-vitl16"

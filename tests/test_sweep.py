@@ -203,8 +203,8 @@ def test_every_diff_parses_stacked_on_the_study_base(diff, monkeypatch):
     cfg = _resolved(*args)
     model, data = cfg["model"]["init_args"], cfg["data"]["init_args"]
     n = model["n_per_edge"]
-    # Cube and sphere alike: the net's M is the cube's M for n_per_edge.
-    assert model["net"]["init_args"]["num_vertices"] == 6 * n**2 - 12 * n + 8
+    # Cube and sphere alike: the module sizes the net to its mesh; no row states M.
+    assert "num_vertices" not in model["net"]["init_args"]
     name = diff.stem if diff else "full"
     if name.startswith("mesh_n"):
         assert n == int(name.removeprefix("mesh_n"))

@@ -1,7 +1,5 @@
-# Mesh-size sweep: the cube with 14 points per edge, M = 6 n^2 - 12 n + 8 = 1016 vertices.
+# Mesh-size sweep: the cube with 14 points per edge, M = 6 n^2 - 12 n + 8 = 1016 vertices (the
+# paper's mesh; the network's vertex count follows the mesh).
 model:
   init_args:
     n_per_edge: 14
-    net:
-      init_args:
-        num_vertices: 1016

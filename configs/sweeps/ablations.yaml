@@ -2,7 +2,7 @@
 #   python -m lightning_canon.sweep --base configs/study.yaml --grid configs/ablations/ --out results/study
 # one agent run per row: the study base, the one-GPU trainer preset, then the row's diff
 # (`${args}` expands to `--config=<diff>` and the fixed budget and seed). Row "full" stacks the
-# base onto itself, which changes nothing; mesh_n10 is the base's own mesh size, kept so the
+# base onto itself, which changes nothing; mesh_n6 is the base's own mesh size, kept so the
 # mesh sweep reads as three runs in the W&B table.
 #   wandb sweep configs/sweeps/ablations.yaml      # prints the sweep id
 #   wandb agent <entity>/<project>/<sweep id>

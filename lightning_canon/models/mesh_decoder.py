@@ -135,7 +135,8 @@ class MeshDecoder(nn.Module):
     (DETR's query_pos), grounding each query at its vertex. Pixel tokens (a 1x1 projection of the
     pixel features to ``dim`` when the widths differ) get the 2D sine encoding on the keys.
     The canonical mesh is owned by the caller and its vertices are passed at ``forward``;
-    ``num_vertices`` (from the config) sizes the query table and must match them.
+    ``num_vertices`` (the mesh's M, passed down by ``CanonModule``) sizes the query table and
+    must match them.
 
     Args:
         num_vertices: M, the number of mesh vertices (rows of the query embedding table).

@@ -27,7 +27,8 @@ class CanonNet(nn.Module):
 
     Args:
         backbone: the image backbone.
-        num_vertices: M, vertices of the canonical mesh (sizes the vertex query table).
+        num_vertices: M, vertices of the canonical mesh (sizes the vertex query table);
+            ``CanonModule`` passes its mesh's, so configs do not state it.
         decoder_channels: UPerNet channels (the dense feature width C).
         pool_scales: UPerNet pyramid-pooling output sizes.
         pyramid: "vit", "native" or "auto" (see above).
@@ -49,7 +50,7 @@ class CanonNet(nn.Module):
     def __init__(
         self,
         backbone: nn.Module,
-        num_vertices: int = 1016,
+        num_vertices: int,
         decoder_channels: int = 512,
         pool_scales: tuple[int, ...] = (1, 2, 3, 6),
         pyramid: str = "auto",

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from typing import Any
+from typing import Any, Protocol
 
 import torch
 from lightning.pytorch import LightningModule
@@ -49,9 +49,19 @@ from lightning_canon.training.alignment import (
     valid_on_grid,
 )
 
-__all__ = ["READOUTS", "CanonModule", "cosine_lr_factor"]
+__all__ = ["READOUTS", "CanonModule", "NetForMesh", "cosine_lr_factor"]
 
 READOUTS = ("argmax", "expected")
+
+
+class NetForMesh(Protocol):
+    """Builds the network for a mesh of ``num_vertices`` vertices (a class such as ``CanonNet``).
+
+    In a config, ``net`` is the network's ``class_path`` and ``init_args`` without
+    ``num_vertices``: the module builds its mesh first and passes the mesh's vertex count.
+    """
+
+    def __call__(self, *, num_vertices: int) -> nn.Module: ...  # noqa: D102
 
 
 def cosine_lr_factor(step: int, total_steps: int, min_ratio: float, warmup_steps: int = 0) -> float:
@@ -83,7 +93,11 @@ class CanonModule(LightningModule):
     Args:
         net: the correspondence network (e.g. :class:`~lightning_canon.models.CanonNet`):
             ``forward(images (N, 3, H, W) in [0, 1], vertices (M, 3))`` returning
-            ``cos_logits`` (N, M, h, w) and ``mask_logits`` (N, h, w).
+            ``cos_logits`` (N, M, h, w) and ``mask_logits`` (N, h, w). Given as a builder
+            (a config's ``class_path``/``init_args``, or any :class:`NetForMesh`), it is
+            called with ``num_vertices=M`` of the mesh below; given as a module, its
+            ``num_vertices`` must be M. A config or checkpoint written when configs stated
+            ``num_vertices`` still loads when that value is M.
         aligner: the per-sequence alignment; ``None`` means ``SequenceAligner()`` (RANSAC).
         mesh: canonical mesh kind, ``"cube"``, ``"sphere"`` or ``"file"``.
         n_per_edge: cube subdivision (M = 6 n^2 - 12 n + 8; 14 gives the paper's 1016).
@@ -120,7 +134,7 @@ class CanonModule(LightningModule):
 
     def __init__(
         self,
-        net: nn.Module,
+        net: NetForMesh | nn.Module,
         aligner: SequenceAligner | None = None,
         mesh: str = "cube",
         n_per_edge: int = 14,
@@ -153,20 +167,31 @@ class CanonModule(LightningModule):
             self.save_hyperparameters()
         if readout not in READOUTS:
             raise ValueError(f"readout must be one of {READOUTS}, got {readout!r}")
+        canonical = build_canonical_mesh(mesh, n_per_edge, num_vertices, mesh_path)
+        M = int(canonical.vertices.shape[0])
+        mesh_desc = f"the {mesh} mesh (n_per_edge={n_per_edge}, num_vertices={num_vertices})"
+        if not isinstance(net, nn.Module):
+            stated = getattr(net, "keywords", {}).get("num_vertices")  # a config that states M
+            if stated is not None and int(stated) != M:
+                raise ValueError(
+                    f"net num_vertices={stated} but {mesh_desc} has M={M} "
+                    "vertices; drop num_vertices from the net's init_args: the module sizes the "
+                    "network from its mesh"
+                )
+            net = net(num_vertices=M)
+        net_vertices = getattr(net, "num_vertices", None)
+        if net_vertices is not None and int(net_vertices) != M:
+            raise ValueError(
+                f"net.num_vertices={net_vertices} but {mesh_desc} has M={M} "
+                "vertices; build the net with num_vertices=M, or pass its class and arguments "
+                "and let the module size it"
+            )
         self.net = net
         if compile_network:
             net.compile(**({} if compile_network is True else dict(compile_network)))
         self.aligner = aligner if aligner is not None else SequenceAligner()
-        canonical = build_canonical_mesh(mesh, n_per_edge, num_vertices, mesh_path)
         self.register_buffer("vertices", canonical.vertices.float())
         self.register_buffer("faces", canonical.faces.long())
-        net_vertices = getattr(net, "num_vertices", None)
-        if net_vertices is not None and int(net_vertices) != self.num_vertices:
-            raise ValueError(
-                f"net.num_vertices={net_vertices} but the {mesh} mesh has M={self.num_vertices} "
-                f"vertices (n_per_edge={n_per_edge}, num_vertices={num_vertices}); set the net's "
-                "num_vertices to M"
-            )
         self.register_buffer("tau", torch.tensor(float(tau)))
         self.readout = readout
         # Last step's targets for image logging (references only; no copies, no syncs).

@@ -165,3 +165,56 @@ def test_fused_optimizer_option_steps_like_the_plain_one():
 def test_mismatched_vertex_count_is_reported():
     with pytest.raises(ValueError, match="num_vertices"):
         CanonModule(tiny_net(57), n_per_edge=N_PER_EDGE)
+
+
+def _net_config(**extra) -> dict:
+    return {
+        "class_path": "lightning_canon.models.CanonNet",
+        "init_args": {
+            "backbone": {
+                "class_path": "lightning_canon.models.ConvBackbone",
+                "init_args": {"channels": [8, 16], "first_stride": 2, "convs_per_stage": 0},
+            },
+            "decoder_channels": 16,
+            "mesh_dim": 16,
+            "mesh_heads": 2,
+            "mesh_ffn": 32,
+            "embed_dim": 16,
+            "mask_hidden": 8,
+            **extra,
+        },
+    }
+
+
+@pytest.mark.parametrize("mesh", [{"n_per_edge": 3}, {"mesh": "sphere", "num_vertices": 30}])
+def test_the_network_is_sized_by_the_mesh_and_the_checkpoint_rebuilds_it(tmp_path, mesh):
+    import lightning as L
+    from lightning.pytorch.cli import instantiate_module
+    from lightning.pytorch.core.mixins.hparams_mixin import _given_hyperparameters_context
+
+    config = {"net": _net_config(), **mesh}
+    with _given_hyperparameters_context(
+        hparams=dict(config), instantiator="lightning.pytorch.cli.instantiate_module"
+    ):
+        module = instantiate_module(CanonModule, config)
+    M = 26 if "n_per_edge" in mesh else 30
+    assert module.num_vertices == module.net.num_vertices == M
+    assert module.net.mesh_decoder.query_embed.num_embeddings == M
+    assert "num_vertices" not in module.hparams["net"]["init_args"]
+    trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False)
+    trainer.strategy.connect(module)
+    trainer.save_checkpoint(tmp_path / "new.ckpt")
+    loaded = CanonModule.load_from_checkpoint(tmp_path / "new.ckpt", weights_only=True)
+    assert loaded.net.num_vertices == M
+    for a, b in zip(module.state_dict().values(), loaded.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_a_config_that_still_states_num_vertices_loads_or_says_what_to_drop():
+    from lightning.pytorch.cli import instantiate_module
+
+    # Configs and checkpoints written when configs stated M: the same M loads as before.
+    same = instantiate_module(CanonModule, {"net": _net_config(num_vertices=26), "n_per_edge": 3})
+    assert same.net.num_vertices == 26
+    with pytest.raises(ValueError, match="drop num_vertices from the net's init_args"):
+        instantiate_module(CanonModule, {"net": _net_config(num_vertices=56), "n_per_edge": 3})

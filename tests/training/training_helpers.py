@@ -87,7 +87,6 @@ def tiny_model_override(**net_args) -> dict:
             "class_path": "lightning_canon.models.ConvBackbone",
             "init_args": {"channels": [8, 16], "first_stride": 2},
         },
-        "num_vertices": 56,
         "decoder_channels": 16,
         "mesh_dim": 16,
         "mesh_heads": 2,
