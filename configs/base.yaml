@@ -24,10 +24,7 @@ trainer:
   plugins:
     - class_path: lightning_canon.training.reliability.AtomicCheckpointIO  # never a truncated checkpoint
   callbacks:
-    - class_path: lightning_canon.training.TemperatureSchedule
-      init_args:
-        boundaries: [0.3, 0.8]
-        values: [0.2, 0.17, 0.13, 0.1]
+    - class_path: lightning_canon.training.TemperatureSchedule  # tau: its defaults, the paper's
     - class_path: lightning_canon.training.AugmentationSchedule
     - class_path: lightning_canon.training.PnPValidation
     - class_path: lightning_canon.training.CorrespondenceImageLogger
@@ -107,7 +104,6 @@ model:
     weight_decay: 0.05
     fused_optimizer: true            # fp32 on the CPU: the fused AdamW kernel, half the time
     warmup_steps: 20
-    tau: 0.2
     readout: expected                # expected point sum_m p_m V_m (docs/design.md section 12)
     pnp_reproj_px: 4.0
     pnp_min_points: 10

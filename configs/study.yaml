@@ -24,10 +24,7 @@ trainer:
         save_dir: runs
         name: study
   callbacks:
-    - class_path: lightning_canon.training.TemperatureSchedule
-      init_args:
-        boundaries: [0.3, 0.8]
-        values: [0.2, 0.17, 0.13, 0.1]
+    - class_path: lightning_canon.training.TemperatureSchedule  # as in base.yaml
     - class_path: lightning_canon.training.AugmentationSchedule
     - class_path: lightning_canon.training.PnPValidation
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint    # last.ckpt: the evaluated one

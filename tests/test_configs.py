@@ -127,7 +127,9 @@ def test_runs_are_diffs_over_the_base_and_resolve_as_pinned(run, monkeypatch):
         data["photometric_aug"],
         data["max_eval_groups"],
     ) == PINNED[run]["data"]
-    # Shared by every run, stated once in base.yaml.
+    # Shared by every run, stated once in base.yaml; the temperature only by the schedule.
+    for text in ((CONFIGS / "base.yaml").read_text(), (CONFIGS / run).read_text()):
+        assert "\n    tau:" not in text and "values:" not in text
     schedule = trainer["callbacks"][0]
     assert schedule["class_path"].endswith("TemperatureSchedule")
     assert schedule["init_args"]["values"] == [0.2, 0.17, 0.13, 0.1] and model["tau"] == 0.2

@@ -48,6 +48,7 @@ from lightning_canon.training.alignment import (
     correspondence_statistics,
     valid_on_grid,
 )
+from lightning_canon.training.callbacks import temperature_at
 
 __all__ = ["READOUTS", "CanonModule", "NetForMesh", "cosine_lr_factor"]
 
@@ -120,7 +121,10 @@ class CanonModule(LightningModule):
             (``precision: bf16-mixed`` and ``gradient_clip_val > 0``) gets the plain AdamW,
             with a warning.
         warmup_steps: linear warm-up steps.
-        tau: initial softmax temperature (``TemperatureSchedule`` updates it every step).
+        tau: softmax temperature until a ``TemperatureSchedule`` sets it (before every
+            training step, from the schedule's first value on): what validating or predicting
+            with an untrained module uses. The default is the default schedule's first value,
+            so a config states the temperature once, in the schedule.
         readout: 3D point per pixel at inference: ``"argmax"`` vertex or ``"expected"`` point
             ``sum_m p_m V_m``.
         mask_threshold: inference foreground threshold on ``sigmoid(mask_logits)``.
@@ -152,7 +156,7 @@ class CanonModule(LightningModule):
         betas: tuple[float, float] = (0.9, 0.999),
         fused_optimizer: bool = False,
         warmup_steps: int = 0,
-        tau: float = 0.2,
+        tau: float = temperature_at(0.0),
         readout: str = "argmax",
         mask_threshold: float = 0.5,
         pnp_reproj_px: float = 4.0,
