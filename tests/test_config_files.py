@@ -112,3 +112,13 @@ def test_read_config_drops_only_the_base_key(tmp_path):
     assert mapping == {"model": {"init_args": {"base_lr": 1}}}
     assert base == tmp_path / "base.yaml"
     assert read_config(tmp_path / "base.yaml")[1] is None
+
+
+def test_a_base_with_python_tags_is_refused_without_running_them(tmp_path, capsys):
+    marker = tmp_path / "MARKER"
+    (tmp_path / "evil.yaml").write_text(f'x: !!python/object/apply:os.system ["touch {marker}"]\n')
+    (tmp_path / "diff.yaml").write_text("base: evil.yaml\n")
+    with pytest.raises(SystemExit) as exit_info:
+        main(["fit", "--config", str(tmp_path / "diff.yaml"), "--print_config"])
+    assert exit_info.value.code == 2 and not marker.exists()
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1

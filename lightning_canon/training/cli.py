@@ -46,7 +46,12 @@ from lightning.pytorch import LightningDataModule
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
 from lightning_canon import allowlist
-from lightning_canon.config_files import ConfigBaseError, config_stack, without_base_line
+from lightning_canon.config_files import (
+    BASE_KEY,
+    ConfigBaseError,
+    config_stack,
+    without_base_line,
+)
 from lightning_canon.training.module import CanonModule
 from lightning_canon.training.run_folder import claim_run_folder
 
@@ -84,12 +89,16 @@ class ConfigFileWithBase(ActionConfigFile):
 
     def __call__(self, parser, cfg, values, option_string=None):  # noqa: D102
         try:
-            stack = config_stack(values) if Path(str(values)).is_file() else None
-        except (ConfigBaseError, OSError, UnicodeDecodeError, ValueError) as exn:
-            raise TypeError(f'Parser key "{self.dest}": {exn}') from None
-        if stack is None or len(stack) == 1:
+            top = yaml.safe_load(Path(str(values)).read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, ValueError, yaml.YAMLError):
+            top = None  # a config string, or a file that jsonargparse reports on as it reads it
+        if not (isinstance(top, dict) and BASE_KEY in top):
             super().__call__(parser, cfg, values, option_string)
             return
+        try:
+            stack = config_stack(values)
+        except (ConfigBaseError, OSError, UnicodeDecodeError, ValueError, yaml.YAMLError) as exn:
+            raise TypeError(f'Parser key "{self.dest}": {" ".join(str(exn).split())}') from None
         token = _dropping_base_line.set(True)
         try:
             for path in stack:
