@@ -19,6 +19,8 @@ import lightning as L
 import pytest
 import yaml
 from lightning.fabric.plugins.environments import SLURMEnvironment, TorchElasticEnvironment
+from lightning.fabric.utilities.rank_zero import rank_zero_only as fabric_rank_zero_only
+from lightning.pytorch.utilities.rank_zero import rank_zero_only as pl_rank_zero_only
 
 from lightning_canon.training.cli import main
 
@@ -55,6 +57,9 @@ def clean_env(monkeypatch):
         monkeypatch.delenv(name, raising=False)
     monkeypatch.setenv("DINOV3_WEIGHTS", "/path/to/dinov3-vitl16")
     monkeypatch.setattr(sys, "argv", ["train.py"])
+    # a trainer built for rank 5 sets the process-wide rank of rank_zero_only: restore it after
+    for rank_zero in {fabric_rank_zero_only, pl_rank_zero_only}:
+        monkeypatch.setattr(rank_zero, "rank", getattr(rank_zero, "rank", 0), raising=False)
     return monkeypatch
 
 
