@@ -49,7 +49,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from data_prep._cli import OneLineParser
+from lightning_canon.command_line import OneLineArgumentParser
 from lightning_canon.data import schema
 from lightning_canon.data.shards import MAX_IMAGE_SIDE, ShardWriter, check_prefix
 from lightning_canon.eval.benchmarks import BENCHMARKS, EntryFault, get_adapter, record_to_group
@@ -260,7 +260,7 @@ def convert(
 
 
 def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
-    p = OneLineParser(
+    p = OneLineArgumentParser(
         prog="python -m data_prep.benchmarks",
         description="Convert an evaluation benchmark into V=1 evaluation shards.",
     )

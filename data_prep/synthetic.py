@@ -17,7 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from data_prep._cli import OneLineParser
+from lightning_canon.command_line import OneLineArgumentParser
 from lightning_canon.data.procedural import CATEGORIES
 from lightning_canon.data.shards import contact_sheet
 from lightning_canon.data.synthetic import SPLITS, check_arguments, generate_dataset
@@ -27,7 +27,7 @@ __all__ = ["main"]
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Command-line entry point (``python -m data_prep.synthetic --help``)."""
-    parser = OneLineParser(
+    parser = OneLineArgumentParser(
         prog="python -m data_prep.synthetic", description=__doc__.split("\n\n")[0]
     )
     parser.add_argument("--out", required=True, help="output folder")

@@ -74,7 +74,6 @@ from typing import Any
 
 import numpy as np
 
-from data_prep._cli import OneLineParser
 from data_prep.storage import PARTIAL, Store, is_url
 from data_prep.uco3d_format import (
     MetadataError,
@@ -92,6 +91,7 @@ from data_prep.uco3d_format import (
     undistort_pixels,
     undistortion_maps,
 )
+from lightning_canon.command_line import OneLineArgumentParser
 from lightning_canon.data import schema
 from lightning_canon.data.shards import MAX_IMAGE_SIDE, out_folder_problem, write_tar
 
@@ -1149,7 +1149,7 @@ def _location(text: str) -> str | Path:
 
 
 def _parse(argv: Sequence[str] | None) -> tuple[ConvertConfig, argparse.Namespace]:
-    p = OneLineParser(
+    p = OneLineArgumentParser(
         prog="python -m data_prep.uco3d",
         description="uCO3D -> lightning_canon training shards. Steps other than converting: "
         "'python -m data_prep.uco3d index ...' (build the set-list index before parts start) "
@@ -1256,7 +1256,7 @@ def _report(manifest: dict[str, Any], out: Any) -> None:
 
 
 def _main_merge(argv: Sequence[str]) -> None:
-    p = OneLineParser(
+    p = OneLineArgumentParser(
         prog="python -m data_prep.uco3d merge",
         description="Check every shard of the finished parts once and write manifest.json.",
     )
@@ -1272,7 +1272,7 @@ def _main_merge(argv: Sequence[str]) -> None:
 
 
 def _main_index(argv: Sequence[str]) -> None:
-    p = OneLineParser(
+    p = OneLineArgumentParser(
         prog="python -m data_prep.uco3d index",
         description="Build the set-list index that every part of a conversion reads.",
     )

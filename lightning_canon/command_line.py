@@ -1,6 +1,8 @@
-"""What the command-line tools (``predict``, ``evaluate``) share: exit codes, errors, checks.
+"""What the command-line tools share: the argument parser, exit codes, errors, checks.
 
-A tool's body raises :class:`InputError` for anything the user can fix; :func:`run_guarded`
+Every tool (``predict``, ``evaluate``, ``sweep`` and the ``data_prep`` commands) parses its
+flags with :class:`OneLineArgumentParser`, so a usage error is one line on stderr and exit
+code 2. A tool's body raises :class:`InputError` for anything the user can fix; :func:`run_guarded`
 turns it into one line on stderr and exit code 2, and any other failure into one line and exit
 code 1 (``--debug`` shows the traceback instead). The argument checks here raise
 :class:`InputError` before anything slow (the model) is loaded.
@@ -8,17 +10,20 @@ code 1 (``--debug`` shows the traceback instead). The argument checks here raise
 
 from __future__ import annotations
 
+import argparse
 import sys
 import tempfile
 import warnings
 from collections.abc import Callable
 from pathlib import Path
+from typing import NoReturn
 
 __all__ = [
     "EXIT_BAD_INPUT",
     "EXIT_ERROR",
     "EXIT_OK",
     "InputError",
+    "OneLineArgumentParser",
     "check_device",
     "check_output_folder",
     "one_line",
@@ -32,6 +37,33 @@ EXIT_BAD_INPUT = 2
 
 class InputError(ValueError):
     """Bad user input: reported as one line on stderr with exit code 2."""
+
+
+class OneLineArgumentParser(argparse.ArgumentParser):
+    """The parser of every command-line tool: a usage error is one line and exit code 2.
+
+    The line is ``<prog>: error: <message> (see --help)`` instead of argparse's usage screen.
+    Given ``dash_example`` (a flag with a value, e.g. ``--bbox=-5,0,40,60``), a flag left
+    without its value is told that a value starting with ``-`` needs ``=``.
+
+    This is :class:`argparse.ArgumentParser`, not ``jsonargparse.ArgumentParser`` (the
+    parser of ``train.py``): jsonargparse 4 validates every value again after parsing, and
+    for these flags that changes what the tools promise. Its type errors name the key, not
+    the flag, over two lines (``Parser key "crop_size": Expected a <class 'int'>``); it
+    refuses ``nan`` and ``inf`` floats, which the tools' own checks report more precisely; it
+    calls a ``type`` again on its converted value (``type=Path`` with ``action="append"``
+    fails on the default list); the "required" message names ``dest`` keys, not flags; and
+    ``--help`` gains type and default notes on every flag.
+    """
+
+    def __init__(self, *args, dash_example: str | None = None, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.dash_example = dash_example
+
+    def error(self, message: str) -> NoReturn:  # noqa: D102 - argparse API
+        if self.dash_example is not None and "expected one argument" in message:
+            message += f"; a value starting with '-' needs '=', e.g. {self.dash_example}"
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see --help)\n")
 
 
 def one_line(exn: BaseException) -> str:

@@ -72,12 +72,15 @@ from lightning_canon.command_line import (
     EXIT_BAD_INPUT,
     EXIT_OK,
     InputError,
+    OneLineArgumentParser,
     check_device,
     check_output_folder,
     run_guarded,
 )
 
 __all__ = [
+    "EXIT_BAD_INPUT",
+    "EXIT_OK",
     "collect_predictions",
     "evaluate",
     "main",
@@ -750,15 +753,8 @@ def evaluate(
 
 
 # --------------------------------------------------------------------------------------- CLI
-class _Parser(argparse.ArgumentParser):
-    """argparse whose usage errors are one line on stderr and exit code 2."""
-
-    def error(self, message: str):  # noqa: D102 - argparse API
-        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see --help)\n")
-
-
 def _parser() -> argparse.ArgumentParser:
-    parser = _Parser(
+    parser = OneLineArgumentParser(
         prog="python -m lightning_canon.evaluate",
         description="Single-view pose accuracy of a checkpoint with the paper's protocol.",
         epilog=(

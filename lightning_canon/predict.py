@@ -68,6 +68,7 @@ from lightning_canon.command_line import (
     EXIT_BAD_INPUT,
     EXIT_OK,
     InputError,
+    OneLineArgumentParser,
     check_device,
     check_output_folder,
     one_line,
@@ -603,18 +604,10 @@ def _json_result(
 
 
 # --------------------------------------------------------------------------------------- CLI
-class _Parser(argparse.ArgumentParser):
-    """argparse whose usage errors are one line on stderr and exit code 2."""
-
-    def error(self, message: str):  # noqa: D102 - argparse API
-        if "expected one argument" in message:
-            message += "; a value starting with '-' needs '=', e.g. --bbox=-5,0,40,60"
-        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see --help)\n")
-
-
 def _parser() -> argparse.ArgumentParser:
-    parser = _Parser(
+    parser = OneLineArgumentParser(
         prog="python -m lightning_canon.predict",
+        dash_example="--bbox=-5,0,40,60",
         description=(
             "6D pose (translation up to scale) of the object in each image, in the canonical "
             "frame shared by all categories: x_cam = R @ x_cube + t."

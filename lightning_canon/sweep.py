@@ -56,6 +56,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from lightning_canon.command_line import OneLineArgumentParser
+
 __all__ = [
     "TABLE_COLUMNS",
     "Row",
@@ -839,13 +841,6 @@ def write_outputs(
 
 
 # --------------------------------------------------------------------------------------- CLI
-class _Parser(argparse.ArgumentParser):
-    """argparse whose usage errors are one line on stderr and exit code 2."""
-
-    def error(self, message: str):  # noqa: D102 - argparse API
-        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see --help)\n")
-
-
 def _positive(text: str) -> int:
     value = int(text)
     if value < 1:
@@ -854,7 +849,7 @@ def _positive(text: str) -> int:
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = _Parser(
+    parser = OneLineArgumentParser(
         prog="python -m lightning_canon.sweep",
         description=(
             "Train every ablation row under one budget and seed, evaluate each on held-out "
