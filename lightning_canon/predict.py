@@ -74,6 +74,7 @@ from lightning_canon.command_line import (
     one_line,
     run_guarded,
 )
+from lightning_canon.viz import draw_axes
 
 __all__ = [
     "DEFAULT_MAX_PIXELS",
@@ -480,24 +481,6 @@ def _no_pose(reason: str) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------------------------ output
-def _draw_axes(canvas: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray, length: float):
-    import cv2
-
-    pts = np.concatenate([np.zeros((1, 3)), np.eye(3) * length], 0)  # (4, 3) origin + axes
-    cam = pts @ R.T + t
-    if (cam[:, 2] <= 1e-6).any():
-        return False
-    uv = (cam @ K.T)[:, :2] / cam[:, 2:3]
-    if not np.isfinite(uv).all() or np.abs(uv).max() > 1e6:
-        return False
-    width = max(1, round(max(canvas.shape[:2]) / 150))
-    origin = tuple(int(round(v)) for v in uv[0])
-    for i, color in enumerate([(255, 40, 40), (40, 220, 40), (40, 110, 255)]):
-        end = tuple(int(round(v)) for v in uv[i + 1])
-        cv2.line(canvas, origin, end, color, width, lineType=cv2.LINE_AA)
-    return True
-
-
 def _label(canvas: np.ndarray, text: str) -> None:
     import cv2
 
@@ -544,7 +527,7 @@ def render_overlay(
     if result.get("ok") and result.get("R") is not None:
         # Axes 1.5 half-sides long, shortened for poses close to the camera (t up to scale).
         length = min(1.5 * cube_scale, 0.5 * float(result["t"][2]))
-        if length <= 0 or not _draw_axes(left, K_disp, result["R"], result["t"], length):
+        if length <= 0 or not draw_axes(left, K_disp, result["R"], result["t"], length):
             _label(left, "pose behind the camera")
     else:
         _label(left, "no pose")

@@ -14,6 +14,7 @@ from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor
 
 from lightning_canon.data import schema
+from lightning_canon.viz import draw_axes
 
 __all__ = [
     "AugmentationSchedule",
@@ -410,26 +411,6 @@ def _upsample(img: np.ndarray, size: int) -> np.ndarray:
     return np.asarray(Image.fromarray(img).resize((size, size), Image.NEAREST))
 
 
-def _draw_axes(
-    crop: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray, length: float, ok: bool
-) -> np.ndarray:
-    """Draw the cube frame's axes (x red, y green, z blue) projected with ``K [R | t]``."""
-    from PIL import Image, ImageDraw
-
-    img = Image.fromarray(crop)
-    if not ok:
-        return np.asarray(img)
-    draw = ImageDraw.Draw(img)
-    pts = np.concatenate([np.zeros((1, 3)), np.eye(3) * length], 0)  # (4, 3)
-    cam = pts @ R.T + t
-    if (cam[:, 2] <= 1e-6).any():
-        return np.asarray(img)
-    uv = (cam @ K.T)[:, :2] / cam[:, 2:3]
-    for i, color in enumerate([(255, 0, 0), (0, 255, 0), (0, 96, 255)]):
-        draw.line([tuple(uv[0]), tuple(uv[i + 1])], fill=color, width=2)
-    return np.asarray(img)
-
-
 class CorrespondenceImageLogger(Callback):
     """Every ``every_n_steps`` steps, log correspondence maps and predicted axes of a few crops.
 
@@ -478,14 +459,16 @@ class CorrespondenceImageLogger(Callback):
                 tgt_img = np.zeros_like(pred_img)
             K_big = K[i].double().cpu().numpy().copy()
             K_big[:2] *= np.array([[s / W], [s / H]])
-            axes = _draw_axes(
-                crop_big,
-                K_big,
-                pose["R"][i].double().cpu().numpy(),
-                pose["t"][i].double().cpu().numpy(),
-                length=scale * 1.5,
-                ok=bool(pose["ok"][i]),
-            )
+            axes = crop_big.copy()
+            if pose["ok"][i]:
+                draw_axes(
+                    axes,
+                    K_big,
+                    pose["R"][i].double().cpu().numpy(),
+                    pose["t"][i].double().cpu().numpy(),
+                    length=scale * 1.5,
+                    width=2,
+                )
             rows.append(np.concatenate([crop_big, pred_img, tgt_img, axes], axis=1))
         return np.concatenate(rows, axis=0)
 
