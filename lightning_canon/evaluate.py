@@ -788,7 +788,10 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--batch-size", type=int, default=8, help="groups per batch")
     parser.add_argument(
-        "--crop-size", type=int, help="network crop side (default: from the checkpoint's run)"
+        "--crop-size",
+        type=int,
+        help="network crop side (default: the training run's, from the datamodule settings "
+        "saved in the checkpoint)",
     )
     parser.add_argument("--num-workers", type=int, default=0, help="dataloader workers")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
