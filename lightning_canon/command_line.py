@@ -1,12 +1,12 @@
 """What the command-line tools share: the argument parser, exit codes, errors, checks.
 
-Every tool (``predict``, ``evaluate``, ``sweep`` and the ``data_prep`` commands) parses its
-flags with :class:`OneLineArgumentParser`, so a usage error is one line on stderr and exit
-code 2. A tool's body raises :class:`InputError` for anything the user can fix; :func:`run_guarded`
-turns it into one line on stderr and exit code 2, and any other failure into one line and exit
-code 1 (``--debug`` shows the traceback instead). The argument checks here raise
-:class:`InputError` before anything slow (the model) is loaded.
-"""
+``predict``, ``evaluate``, ``sweep`` and the ``data_prep`` converters (``synthetic``,
+``benchmarks``, ``uco3d``) parse their flags with :class:`OneLineArgumentParser`, so a usage
+error is one line on stderr and exit code 2. A tool's body raises :class:`InputError` for
+anything the user can fix; :func:`run_guarded` turns it into one line on stderr and exit code
+2, and any other failure into one line and exit code 1 (``--debug`` shows the traceback
+instead). The argument checks here raise :class:`InputError` before anything slow (the model)
+is loaded."""
 
 from __future__ import annotations
 
@@ -40,14 +40,14 @@ class InputError(ValueError):
 
 
 class OneLineArgumentParser(argparse.ArgumentParser):
-    """The parser of every command-line tool: a usage error is one line and exit code 2.
+    """The parser of the command-line tools: a usage error is one line and exit code 2.
 
     The line is ``<prog>: error: <message> (see --help)`` instead of argparse's usage screen.
     Given ``dash_example`` (a flag with a value, e.g. ``--bbox=-5,0,40,60``), a flag left
     without its value is told that a value starting with ``-`` needs ``=``.
 
     This is :class:`argparse.ArgumentParser`, not ``jsonargparse.ArgumentParser`` (the
-    parser of ``train.py``): jsonargparse 4 validates every value again after parsing, and
+    parser of ``train.py``): jsonargparse (4.54) validates every value again after parsing, and
     for these flags that changes what the tools promise. Its type errors name the key, not
     the flag, over two lines (``Parser key "crop_size": Expected a <class 'int'>``); it
     refuses ``nan`` and ``inf`` floats, which the tools' own checks report more precisely; it
