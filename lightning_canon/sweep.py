@@ -1,9 +1,9 @@
-"""The ablation study: train every row under one budget and seed, evaluate, tabulate.
+"""The ablation study: train every row under one budget at one or more seeds, evaluate, tabulate.
 
 Usage::
 
     python -m lightning_canon.sweep --base configs/study.yaml --grid configs/ablations/ \
-        --out results/study [--rows full,no_pca,...] [--max-steps N] [--seed S] \
+        --out results/study [--rows full,no_pca,...] [--max-steps N] [--seed S | --seeds 0,1,2] \
         [--dry-run] [--resume]
 
 Rows (docs/study.md):
@@ -13,28 +13,35 @@ Rows (docs/study.md):
   ``no_alignment``, ``k2``, ``k1``), named after the file;
 - one row per ``*.yaml`` diff in ``--mesh-dir`` (default: the folder named after the base,
   ``configs/study/``: ``mesh_n6``, ``mesh_n10``, ``mesh_n14``). A diff that changes nothing in
-  the base (``mesh_n6`` on ``configs/study.yaml``) is not trained again: it reuses ``full``.
+  the base (``mesh_n6`` on ``configs/study.yaml``) is not trained again: it reuses ``full``
+  (at the same seed).
 
-Each row is one subprocess::
+Every row runs at every seed. A run is one (row, seed) pair with its own folder, ``RUN``:
+``OUT/<row>`` when the sweep has one seed (``--seed S``, or the base's ``seed_everything``
+when neither flag is given), ``OUT/<row>/seed<S>`` when ``--seeds`` names several. Each run is
+one subprocess::
 
     python train.py fit --config BASE [--config OVERRIDE ...] [--config DIFF] \
         [--seed_everything S] [--trainer.max_steps N] \
-        --trainer.default_root_dir OUT/<row> --trainer.logger '[CSVLogger in OUT/<row>/train]'
+        --trainer.default_root_dir RUN --trainer.logger '[CSVLogger in RUN/train]'
 
-whose resolved ``config.yaml`` is copied to ``OUT/<row>/config.yaml``. Its last checkpoint (a
+whose resolved ``config.yaml`` is copied to ``RUN/config.yaml``. Its last checkpoint (a
 fixed budget; no checkpoint is picked by a validation score) is evaluated with
 :func:`lightning_canon.evaluate.evaluate` on held-out instances (``data.val_shards``, split
 ``val``) and on held-out categories (``data.heldout_shards``, split ``heldout``), with the
 convention mapping fitted on training sequences (``data.mapping_shards``). The numbers are the
 headline protocol: ``mapped`` predictions, symmetry-aware error.
 
-Outputs in ``--out``: ``table.csv`` (one line per row x split), ``table.png`` (grouped bars of
-Acc@30), ``summary.md``, ``sweep.json`` (settings and timings), and per row ``config.yaml``,
-``train.log``, ``result.json``, ``train/`` (the Lightning run) and ``eval/<split>/`` (the
-evaluation's own CSV/JSON/PNG files). ``--resume`` skips rows whose ``result.json`` records a
-finished run of the same command; a failed row is reported, recorded and retried on resume,
-and the sweep goes on. Exit code: 0 when every row finished, 1 when one failed, 2 on bad
-arguments.
+Outputs in ``--out``: ``table.csv`` (one line per row x split; with several seeds, one line per
+row x split x seed and the row's ``mean``, ``std`` and ``worst`` lines), ``table.png`` (grouped
+bars of Acc@30; with several seeds at the mean, with std error bars and the worst seed
+marked), ``summary.md``, ``study.json`` (one record per row x seed x split:
+:data:`STUDY_RECORD_KEYS`), ``sweep.json`` (settings and timings), and per run
+``config.yaml``, ``train.log``, ``result.json``, ``train/`` (the Lightning run) and
+``eval/<split>/`` (the evaluation's own CSV/JSON/PNG files). ``--resume`` skips runs whose
+``result.json`` records a finished run of the same command; a failed run is reported,
+recorded and retried on resume, and the sweep goes on. Exit code: 0 when every run finished,
+1 when one failed, 2 on bad arguments.
 """
 
 from __future__ import annotations
@@ -48,23 +55,31 @@ import re
 import shlex
 import shutil
 import signal
+import statistics
 import subprocess
 import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from lightning_canon.command_line import OneLineArgumentParser
 
 __all__ = [
+    "SEED_TABLE_COLUMNS",
+    "STUDY_RECORD_KEYS",
     "TABLE_COLUMNS",
     "Row",
+    "aggregate",
     "main",
+    "parse_seeds",
     "plan_rows",
     "row_command",
+    "run_dir",
     "run_sweep",
+    "seed_table_lines",
+    "study_records",
     "table_lines",
 ]
 
@@ -99,6 +114,34 @@ TABLE_COLUMNS = (
     "same_as",
     "diffs",
 )
+# table.csv of a sweep at several seeds: per row x split, one line per seed (stat "seed"), then
+# the "mean", "std" and "worst" lines over the seeds that finished ("n_seeds" of them).
+SEED_TABLE_COLUMNS = (*TABLE_COLUMNS[:2], "stat", "seed", "n_seeds", *TABLE_COLUMNS[2:])
+STATS = ("mean", "std", "worst")
+# The aggregated columns and which end is worse: the worst seed has the lowest accuracy, the
+# highest error, failure rate and time.
+HIGHER_IS_BETTER = (
+    "acc30",
+    "acc30_asymmetric",
+    "acc30_sym0",
+    "acc30_sym2",
+    "acc30_sym4",
+    "category_mean_acc30",
+    "acc15",
+    "frame_agree30",
+)
+LOWER_IS_BETTER = ("median_deg", "pnp_failure_rate", "train_wall_s", "eval_wall_s")
+# Columns every seed shares (the same evaluation set, the same budget): stated, not averaged.
+COMMON_COLUMNS = ("num_images", "steps", "same_as", "diffs")
+STUDY_RECORD_KEYS = (
+    "row",
+    "seed",
+    "split",
+    "acc30",
+    "acc30_asymmetric",
+    "median_deg",
+    "frame_agree30",
+)
 EXIT_OK, EXIT_FAILED_ROW, EXIT_BAD_INPUT = 0, 1, 2
 
 
@@ -130,7 +173,8 @@ class SweepSettings:
         out: output folder.
         overrides: config files stacked after the base and before each row's diff.
         max_steps: training budget (the base's when None).
-        seed: ``seed_everything`` (the base's when None).
+        seeds: the ``seed_everything`` of each run of a row; ``(None,)``: the base's. With
+            more than one, each run has its own folder (:func:`run_dir`).
         eval_limit: evaluation groups per split (all views of each), None for all.
         mapping_limit: training groups for the convention mapping, None for all.
         eval_batch_size: groups per evaluation batch.
@@ -143,7 +187,7 @@ class SweepSettings:
     out: Path
     overrides: tuple[Path, ...] = ()
     max_steps: int | None = None
-    seed: int | None = None
+    seeds: tuple[int | None, ...] = (None,)
     eval_limit: int | None = 160
     mapping_limit: int | None = 160
     eval_batch_size: int = 8
@@ -279,23 +323,35 @@ def _display(path: Path | str) -> str:
         return str(path)
 
 
-def _train_dir(out: Path, row: str) -> Path:
-    return out / row / "train" / "run"
+def run_dir(settings: SweepSettings, row: str, seed: int | None) -> Path:
+    """The folder of one run: ``OUT/<row>`` with one seed, ``OUT/<row>/seed<S>`` with several."""
+    if len(settings.seeds) == 1:
+        return settings.out / row
+    return settings.out / row / f"seed{seed}"
 
 
-def _last_logged(out: Path, row: str, key: str = "val/frame_agree30") -> float | None:
-    """The last value of ``key`` in the row's training ``metrics.csv`` (None if absent)."""
+def _train_dir(folder: Path) -> Path:
+    return folder / "train" / "run"
+
+
+def _last_logged(folder: Path, key: str = "val/frame_agree30") -> float | None:
+    """The last value of ``key`` in the run's training ``metrics.csv`` (None if absent).
+
+    Args:
+        folder: the run's folder (:func:`run_dir`).
+        key: the logged metric.
+    """
     try:
-        with open(_train_dir(out, row) / "metrics.csv", newline="") as f:
+        with open(_train_dir(folder) / "metrics.csv", newline="") as f:
             values = [r[key] for r in csv.DictReader(f) if r.get(key) not in (None, "")]
     except (OSError, KeyError, csv.Error):
         return None
     return float(values[-1]) if values else None
 
 
-def row_command(row: Row, settings: SweepSettings) -> list[str]:
-    """The ``python train.py fit ...`` command of one row (module docstring)."""
-    row_dir = settings.out / row.name
+def row_command(row: Row, settings: SweepSettings, seed: int | None) -> list[str]:
+    """The ``python train.py fit ...`` command of one row at one seed (module docstring)."""
+    row_dir = run_dir(settings, row.name, seed)
     logger = [
         {
             "class_path": "lightning.pytorch.loggers.CSVLogger",
@@ -305,8 +361,8 @@ def row_command(row: Row, settings: SweepSettings) -> list[str]:
     cmd = [settings.python, _display(settings.train_script), "fit"]
     for path in (settings.base, *settings.overrides, *row.diffs):
         cmd += ["--config", _display(path)]
-    if settings.seed is not None:
-        cmd += ["--seed_everything", str(settings.seed)]
+    if seed is not None:
+        cmd += ["--seed_everything", str(seed)]
     if settings.max_steps is not None:
         cmd += ["--trainer.max_steps", str(settings.max_steps)]
     cmd += ["--trainer.default_root_dir", str(row_dir)]
@@ -372,13 +428,12 @@ def _prepare_data(settings: SweepSettings) -> float:
     return time.perf_counter() - start
 
 
-def _train(row: Row, settings: SweepSettings, cmd: list[str]) -> tuple[int | str, float]:
-    """Run the row's training subprocess, logging to ``OUT/<row>/train.log``.
+def _train(row_dir: Path, settings: SweepSettings, cmd: list[str]) -> tuple[int | str, float]:
+    """Run one training subprocess, logging to ``RUN/train.log``.
 
     Returns:
         The exit code (or ``"timeout"``) and the wall time in seconds.
     """
-    row_dir = settings.out / row.name
     # A retried row starts clean: no stale metrics or checkpoint from an earlier attempt.
     shutil.rmtree(row_dir / "train", ignore_errors=True)
     row_dir.mkdir(parents=True, exist_ok=True)
@@ -435,8 +490,8 @@ def _split_metrics(report: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def _evaluate(row: Row, settings: SweepSettings, config: dict[str, Any]) -> dict[str, Any]:
-    """Evaluate the row's last checkpoint on every split (module docstring)."""
+def _evaluate(row_dir: Path, settings: SweepSettings, config: dict[str, Any]) -> dict[str, Any]:
+    """Evaluate the run's last checkpoint on every split (module docstring)."""
     from lightning_canon.checkpoint import load_checkpoint
     from lightning_canon.evaluate import evaluate
 
@@ -444,7 +499,7 @@ def _evaluate(row: Row, settings: SweepSettings, config: dict[str, Any]) -> dict
     mapping = data.get("mapping_shards") or data.get("train_shards")
     if not mapping:
         raise SweepError("the run's config names no data.mapping_shards or data.train_shards")
-    ckpt_path = _train_dir(settings.out, row.name) / "checkpoints" / "last.ckpt"
+    ckpt_path = _train_dir(row_dir) / "checkpoints" / "last.ckpt"
     checkpoint = load_checkpoint(ckpt_path)
     splits: dict[str, Any] = {}
     for split in SPLITS:
@@ -455,7 +510,7 @@ def _evaluate(row: Row, settings: SweepSettings, config: dict[str, Any]) -> dict
             checkpoint,
             shards,
             mapping_from=mapping,
-            out=settings.out / row.name / "eval" / split,
+            out=row_dir / "eval" / split,
             limit=settings.eval_limit,
             mapping_limit=settings.mapping_limit,
             batch_size=settings.eval_batch_size,
@@ -465,13 +520,13 @@ def _evaluate(row: Row, settings: SweepSettings, config: dict[str, Any]) -> dict
     return splits
 
 
-def _result_path(out: Path, row: str) -> Path:
-    return out / row / "result.json"
+def _result_path(row_dir: Path) -> Path:
+    return row_dir / "result.json"
 
 
-def _read_result(out: Path, row: str) -> dict[str, Any] | None:
+def _read_result(row_dir: Path) -> dict[str, Any] | None:
     try:
-        return json.loads(_result_path(out, row).read_text())
+        return json.loads(_result_path(row_dir).read_text())
     except (OSError, ValueError):
         return None
 
@@ -488,9 +543,9 @@ def _same_run(recorded: list[str], cmd: list[str]) -> bool:
     return list(recorded[1:]) == list(cmd[1:])
 
 
-def _run_row(row: Row, settings: SweepSettings, cmd: list[str]) -> dict[str, Any]:
-    """Train and evaluate one row; failures are caught and recorded, never raised."""
-    row_dir = settings.out / row.name
+def _run_row(row: Row, seed: int | None, settings: SweepSettings, cmd: list[str]) -> dict[str, Any]:
+    """Train and evaluate one row at one seed; failures are caught and recorded, never raised."""
+    row_dir = run_dir(settings, row.name, seed)
     result: dict[str, Any] = {
         "row": row.name,
         "status": "failed",
@@ -498,20 +553,20 @@ def _run_row(row: Row, settings: SweepSettings, cmd: list[str]) -> dict[str, Any
         "command": cmd,
         "diffs": [_display(p) for p in row.diffs],
         "max_steps": settings.max_steps,
-        "seed": settings.seed,
+        "seed": seed,
         "train_wall_s": None,
         "eval_wall_s": None,
         "steps": None,
         "splits": {},
     }
-    code, result["train_wall_s"] = _train(row, settings, cmd)
+    code, result["train_wall_s"] = _train(row_dir, settings, cmd)
     log = row_dir / "train.log"
     if code != 0:
         what = "ran past --row-timeout" if code == "timeout" else f"exited with code {code}"
         result["error"] = f"training {what}; see {_display(log)}"
         result["log_tail"] = _tail(log)
         return result
-    saved = _train_dir(settings.out, row.name) / "config.yaml"
+    saved = _train_dir(row_dir) / "config.yaml"
     if not saved.is_file():
         result["error"] = f"training wrote no config.yaml in {_display(saved.parent)}"
         return result
@@ -524,27 +579,32 @@ def _run_row(row: Row, settings: SweepSettings, cmd: list[str]) -> dict[str, Any
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            result["splits"] = _evaluate(row, settings, yaml.safe_load(saved.read_text()))
+            result["splits"] = _evaluate(row_dir, settings, yaml.safe_load(saved.read_text()))
     except Exception as exn:  # a failed row is recorded and the sweep goes on
         result["error"] = f"evaluation failed: {type(exn).__name__}: {' '.join(str(exn).split())}"
         return result
     finally:
         result["eval_wall_s"] = time.perf_counter() - start
     result["steps"] = result["splits"]["val"]["global_step"]
-    result["frame_agree30"] = _last_logged(settings.out, row.name)
+    result["frame_agree30"] = _last_logged(row_dir)
     result["status"] = "ok"
     return result
 
 
-def _alias(row: Row, target: dict[str, Any], cmd: list[str], out: Path) -> dict[str, Any]:
-    """The result of a row whose diffs change nothing: the target's numbers, marked as such."""
+def _alias(
+    row: Row, seed: int | None, target: dict[str, Any], cmd: list[str], settings: SweepSettings
+) -> dict[str, Any]:
+    """The result of a row whose diffs change nothing: the target's numbers at the same seed,
+    marked as such."""
     result = dict(target)
     result.update(
         row=row.name, same_as=row.same_as, command=cmd, diffs=[_display(p) for p in row.diffs]
     )
-    if (out / target["row"] / "config.yaml").is_file():
-        (out / row.name).mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(out / target["row"] / "config.yaml", out / row.name / "config.yaml")
+    source = run_dir(settings, target["row"], seed) / "config.yaml"
+    if source.is_file():
+        folder = run_dir(settings, row.name, seed)
+        folder.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(source, folder / "config.yaml")
     return result
 
 
@@ -557,34 +617,52 @@ def _headline(result: dict[str, Any]) -> str:
     return ", ".join(parts)
 
 
+def _label(settings: SweepSettings, row: str, seed: int | None) -> str:
+    """How progress lines name a run: the row, and its seed when the sweep has several."""
+    return row if len(settings.seeds) == 1 else f"{row} (seed {seed})"
+
+
+def _order(results: Sequence[dict[str, Any]], rows: Sequence[Row]) -> list[dict[str, Any]]:
+    """Results in table order: by row, then by seed as given."""
+    position = {row.name: i for i, row in enumerate(rows)}
+    return sorted(results, key=lambda r: position[r["row"]])  # stable: seeds keep their order
+
+
 def run_sweep(rows: Sequence[Row], settings: SweepSettings, resume: bool = False) -> list[dict]:
-    """Run, evaluate and tabulate ``rows``; writes every output file (module docstring).
+    """Run, evaluate and tabulate ``rows`` at every seed; writes every output file (module
+    docstring).
+
+    The runs go seed by seed (every row at the first seed, then at the next), so an
+    interrupted sweep leaves whole tables at the seeds it finished.
 
     Args:
         rows: from :func:`plan_rows`.
         settings: shared settings.
-        resume: skip rows with a finished ``result.json`` of the same command.
+        resume: skip runs with a finished ``result.json`` of the same command.
 
     Returns:
-        One result per row, in order (also ``OUT/<row>/result.json``).
+        One result per row and seed, by row then seed (also ``RUN/result.json``).
     """
     out = settings.out
     out.mkdir(parents=True, exist_ok=True)
     sweep_start = time.perf_counter()
-    commands = {row.name: row_command(row, settings) for row in rows}
-    done: dict[str, dict[str, Any]] = {}
+    runs = [(row, seed) for seed in settings.seeds for row in rows]
+    commands = {(row.name, seed): row_command(row, settings, seed) for row, seed in runs}
+    done: dict[tuple[str, int | None], dict[str, Any]] = {}
     if resume:
-        for row in rows:
-            prior = _read_result(out, row.name)
+        for row, seed in runs:
+            prior = _read_result(run_dir(settings, row.name, seed))
             if (
                 prior
                 and prior.get("status") == "ok"
-                and _same_run(prior["command"], commands[row.name])
+                and _same_run(prior["command"], commands[row.name, seed])
             ):
                 if prior.get("frame_agree30") is None:  # results written before the column
-                    prior["frame_agree30"] = _last_logged(out, prior.get("same_as") or row.name)
-                done[row.name] = prior
-    to_train = [r for r in rows if r.name not in done and r.same_as is None]
+                    prior["frame_agree30"] = _last_logged(
+                        run_dir(settings, prior.get("same_as") or row.name, seed)
+                    )
+                done[row.name, seed] = prior
+    to_train = [(r, s) for r, s in runs if (r.name, s) not in done and r.same_as is None]
     data_prep_s = 0.0
     if to_train:
         _say(f"sweep: preparing data for {len(to_train)} run(s) ...")
@@ -594,31 +672,35 @@ def run_sweep(rows: Sequence[Row], settings: SweepSettings, resume: bool = False
     results: list[dict[str, Any]] = []
     durations: list[float] = []
     left = len(to_train)
-    for i, row in enumerate(rows, start=1):
-        prefix = f"[{i}/{len(rows)}] {row.name}"
-        if row.name in done:
-            result = done[row.name]
+    for i, (row, seed) in enumerate(runs, start=1):
+        prefix = f"[{i}/{len(runs)}] {_label(settings, row.name, seed)}"
+        folder = run_dir(settings, row.name, seed)
+        if (row.name, seed) in done:
+            result = done[row.name, seed]
             _say(f"{prefix}: skipped (--resume: finished earlier) | {_headline(result)}")
         elif row.same_as is not None:
-            target = next((r for r in results if r["row"] == row.same_as), None)
+            target = next(
+                (r for r in results if r["row"] == row.same_as and r.get("seed") == seed), None
+            )
             if target is None or target["status"] != "ok":
                 result = {
                     "row": row.name,
                     "status": "failed",
                     "same_as": row.same_as,
+                    "seed": seed,
                     "error": f"its diff changes nothing and row {row.same_as!r} has no result",
-                    "command": commands[row.name],
+                    "command": commands[row.name, seed],
                     "splits": {},
                 }
                 _say(f"{prefix}: FAILED: {result['error']}")
             else:
-                result = _alias(row, target, commands[row.name], out)
+                result = _alias(row, seed, target, commands[row.name, seed], settings)
                 _say(f"{prefix}: same run as {row.same_as} (its diff changes nothing in the base)")
-            _write_json(_result_path(out, row.name), result)
+            _write_json(_result_path(folder), result)
         else:
-            _say(f"{prefix}: training ... ({_display(out / row.name / 'train.log')})")
-            result = _run_row(row, settings, commands[row.name])
-            _write_json(_result_path(out, row.name), result)
+            _say(f"{prefix}: training ... ({_display(folder / 'train.log')})")
+            result = _run_row(row, seed, settings, commands[row.name, seed])
+            _write_json(_result_path(folder), result)
             took = (result["train_wall_s"] or 0.0) + (result["eval_wall_s"] or 0.0)
             durations.append(took)
             left -= 1
@@ -638,18 +720,21 @@ def run_sweep(rows: Sequence[Row], settings: SweepSettings, resume: bool = False
                 if result.get("log_tail"):
                     _say(result["log_tail"])
         results.append(result)
-        # Tables after every row: an interrupted sweep still leaves what it measured.
-        write_outputs(results, settings, time.perf_counter() - sweep_start, data_prep_s)
+        # Tables after every run: an interrupted sweep still leaves what it measured.
+        write_outputs(
+            _order(results, rows), settings, time.perf_counter() - sweep_start, data_prep_s
+        )
     total = time.perf_counter() - sweep_start
-    failed = [r["row"] for r in results if r["status"] != "ok"]
+    failed = [_label(settings, r["row"], r.get("seed")) for r in results if r["status"] != "ok"]
     _say(
-        f"sweep: {len(results) - len(failed)}/{len(results)} rows finished in "
+        f"sweep: {len(results) - len(failed)}/{len(results)} "
+        f"{'runs' if len(settings.seeds) > 1 else 'rows'} finished in "
         f"{_fmt_duration(total)}"
         + (f"; FAILED: {', '.join(failed)}" if failed else "")
         + f"; wrote {_display(out / 'table.csv')}, {_display(out / 'table.png')}, "
-        f"{_display(out / 'summary.md')}"
+        f"{_display(out / 'summary.md')}, {_display(out / 'study.json')}"
     )
-    return results
+    return _order(results, rows)
 
 
 # ------------------------------------------------------------------------------------ output
@@ -682,6 +767,137 @@ def table_lines(results: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     return lines
 
 
+def _seeded_lines(results: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """:func:`table_lines` with each line's ``seed``."""
+    lines = table_lines(results)
+    for line, result in zip(lines, [r for r in results for _ in SPLITS], strict=True):
+        line["seed"] = result.get("seed")
+    return lines
+
+
+class SeedStats(NamedTuple):
+    """One row x split over its seeds, per aggregated column (None where no seed has a value).
+
+    Attributes:
+        n: seeds that finished; only they enter the statistics.
+        mean: the mean over those seeds.
+        std: their sample standard deviation (n - 1 in the denominator); None below 2 seeds.
+        worst: the worst value: the lowest accuracy or agreement, the highest median error,
+            PnP failure rate or time (:data:`HIGHER_IS_BETTER`, :data:`LOWER_IS_BETTER`).
+        worst_seed: the seed of that value (the first in seed order on a tie).
+    """
+
+    n: int
+    mean: dict[str, float | None]
+    std: dict[str, float | None]
+    worst: dict[str, float | None]
+    worst_seed: dict[str, int | None]
+
+
+def aggregate(lines: Sequence[dict[str, Any]]) -> SeedStats:
+    """The statistics of one row x split over its seeds.
+
+    Args:
+        lines: the :func:`table_lines` of one row and split, one per seed, each with its
+            ``seed``; a line whose status is not ``ok`` is left out.
+
+    Returns:
+        :class:`SeedStats`; e.g. ``acc30`` 0.7, 0.6, 0.8 at seeds 0, 1, 2 give mean 0.7,
+        std 0.1, worst 0.6 at seed 1.
+    """
+    finished = [line for line in lines if line["status"] == "ok"]
+    mean: dict[str, float | None] = {}
+    std: dict[str, float | None] = {}
+    worst: dict[str, float | None] = {}
+    worst_seed: dict[str, int | None] = {}
+    for column in (*HIGHER_IS_BETTER, *LOWER_IS_BETTER):
+        values = [
+            (line["seed"], float(line[column]))
+            for line in finished
+            if line.get(column) is not None and math.isfinite(line[column])
+        ]
+        if not values:
+            mean[column] = std[column] = worst[column] = worst_seed[column] = None
+            continue
+        numbers = [v for _, v in values]
+        mean[column] = statistics.fmean(numbers)
+        std[column] = statistics.stdev(numbers) if len(numbers) > 1 else None
+        pick = min if column in HIGHER_IS_BETTER else max
+        worst_seed[column], worst[column] = pick(values, key=lambda sv: sv[1])
+    return SeedStats(len(finished), mean, std, worst, worst_seed)
+
+
+def seed_table_lines(results: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """``table.csv``'s lines for a sweep at several seeds: per row x split, one line per seed
+    (``stat`` = ``seed``), then its ``mean``, ``std`` and ``worst`` lines (:func:`aggregate`;
+    ``n_seeds`` finished seeds; ``seed`` empty, since each column's worst may come from a
+    different seed; the columns every seed shares, :data:`COMMON_COLUMNS`, as they are).
+
+    Args:
+        results: from :func:`run_sweep`, by row then seed.
+
+    Returns:
+        Dicts keyed by :data:`SEED_TABLE_COLUMNS`.
+    """
+    per_seed = _seeded_lines(results)
+    for line in per_seed:
+        line.update(stat="seed", n_seeds=None)
+    lines: list[dict[str, Any]] = []
+    for row in dict.fromkeys(r["row"] for r in results):
+        for split in SPLITS:
+            group = [line for line in per_seed if line["row"] == row and line["split"] == split]
+            lines += group
+            stats = aggregate(group)
+            failed = [str(line["seed"]) for line in group if line["status"] != "ok"]
+            shared = next((line for line in group if line["status"] == "ok"), group[0])
+            for stat in STATS:
+                line = dict.fromkeys(SEED_TABLE_COLUMNS)
+                line.update({c: shared[c] for c in COMMON_COLUMNS})
+                line.update(getattr(stats, stat))
+                line.update(
+                    row=row,
+                    split=split,
+                    stat=stat,
+                    n_seeds=stats.n,
+                    status=f"failed at seed {', '.join(failed)}" if failed else "ok",
+                )
+                lines.append(line)
+    return lines
+
+
+def study_records(
+    results: Sequence[dict[str, Any]], default_seed: int | None = None
+) -> list[dict[str, Any]]:
+    """``study.json``: one record per row x seed x split, keyed by :data:`STUDY_RECORD_KEYS`.
+
+    Accuracies are fractions and ``median_deg`` degrees (the headline protocol: mapped,
+    symmetry-aware); ``frame_agree30`` is the run's, the same on both splits. A failed run's
+    numbers are None (``null``).
+
+    Args:
+        results: from :func:`run_sweep`.
+        default_seed: the seed of a run whose own is None (the base's ``seed_everything``).
+    """
+    records = []
+    for result in results:
+        ok = result["status"] == "ok"
+        seed = result.get("seed")
+        for split in SPLITS:
+            metrics = result.get("splits", {}).get(split, {}) if ok else {}
+            records.append(
+                {
+                    "row": result["row"],
+                    "seed": default_seed if seed is None else seed,
+                    "split": split,
+                    "acc30": metrics.get("acc30"),
+                    "acc30_asymmetric": metrics.get("acc30_asymmetric"),
+                    "median_deg": metrics.get("median_deg"),
+                    "frame_agree30": result.get("frame_agree30") if ok else None,
+                }
+            )
+    return records
+
+
 def _cell(value: Any) -> Any:
     if value is None:
         return ""
@@ -694,38 +910,53 @@ def _pct(value: float | None) -> str:
     return "-" if value is None or not math.isfinite(value) else f"{100 * value:.1f}%"
 
 
-def _write_table(path: Path, lines: Sequence[dict[str, Any]]) -> None:
+def _write_table(
+    path: Path, lines: Sequence[dict[str, Any]], columns: Sequence[str] = TABLE_COLUMNS
+) -> None:
     with open(path, "w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(TABLE_COLUMNS)
-        writer.writerows([[_cell(line[c]) for c in TABLE_COLUMNS] for line in lines])
+        writer.writerow(columns)
+        writer.writerows([[_cell(line[c]) for c in columns] for line in lines])
 
 
-def _plot(path: Path, results: Sequence[dict[str, Any]]) -> None:
+PLOT_BARS = (
+    ("val", "acc30", "held-out instances (val)", "tab:blue", None),
+    ("val", "acc30_asymmetric", "val, asymmetric only", "tab:blue", "//"),
+    ("heldout", "acc30", "held-out categories", "tab:orange", None),
+    ("heldout", "acc30_asymmetric", "held-out cat., asymmetric only", "tab:orange", "//"),
+)
+
+
+def _plot(path: Path, results: Sequence[dict[str, Any]], several_seeds: bool) -> None:
+    """Grouped Acc@30 bars per row; with several seeds the bar is the mean, the error bar the
+    std and a cross the worst seed."""
     # A bare Figure on the Agg canvas: no pyplot, no global backend switch.
     import numpy as np
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    names = [r["row"] for r in results]
+    names = list(dict.fromkeys(r["row"] for r in results))
+    lines = _seeded_lines(results)
     x = np.arange(len(names))
     fig = Figure(figsize=(max(6.0, 1.1 * len(names) + 2), 4.0), dpi=110)
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
-    bars = [
-        ("val", "acc30", "held-out instances (val)", "tab:blue", None),
-        ("val", "acc30_asymmetric", "val, asymmetric only", "tab:blue", "//"),
-        ("heldout", "acc30", "held-out categories", "tab:orange", None),
-        ("heldout", "acc30_asymmetric", "held-out cat., asymmetric only", "tab:orange", "//"),
-    ]
-    width = 0.8 / len(bars)
-    for j, (split, key, label, color, hatch) in enumerate(bars):
-        values = [(r.get("splits", {}).get(split, {}).get(key)) for r in results]
-        heights = [v if v is not None and math.isfinite(v) else 0.0 for v in values]
+    width = 0.8 / len(PLOT_BARS)
+    for j, (split, key, label, color, hatch) in enumerate(PLOT_BARS):
+        stats = [
+            aggregate([ln for ln in lines if ln["row"] == name and ln["split"] == split])
+            for name in names
+        ]
+        heights = [s.mean[key] if s.mean[key] is not None else 0.0 for s in stats]
+        errors = [s.std[key] or 0.0 for s in stats] if several_seeds else None
+        positions = x + (j - (len(PLOT_BARS) - 1) / 2) * width
         ax.bar(
-            x + (j - (len(bars) - 1) / 2) * width,
+            positions,
             heights,
             width,
+            yerr=errors,
+            capsize=2 if several_seeds else 0,
+            error_kw={"elinewidth": 0.8},
             label=label,
             color=color,
             alpha=1.0 if hatch else 0.45,
@@ -733,13 +964,30 @@ def _plot(path: Path, results: Sequence[dict[str, Any]]) -> None:
             edgecolor="black" if hatch else color,
             linewidth=1.2 if hatch else 0.0,
         )
-    for i, r in enumerate(results):
-        if r["status"] != "ok":
+        if several_seeds:
+            worst = [(p, s.worst[key]) for p, s in zip(positions, stats, strict=True)]
+            worst = [(p, w) for p, w in worst if w is not None]
+            ax.plot(
+                [p for p, _ in worst],
+                [w for _, w in worst],
+                linestyle="none",
+                marker="x",
+                markersize=5,
+                markeredgewidth=1.2,
+                color="crimson",
+                label="worst seed" if j == 0 else None,
+            )
+    for i, name in enumerate(names):
+        if all(r["status"] != "ok" for r in results if r["row"] == name):
             ax.text(i, 0.02, "failed", ha="center", va="bottom", rotation=90, color="red")
+    seeds = sorted({r.get("seed") for r in results}, key=str)
     ax.set_xticks(x, names, rotation=30, ha="right", fontsize=8)
     ax.set_ylim(0, 1)
     ax.set_ylabel("Acc@30 (symmetry-aware, mapped)")
-    ax.set_title("Ablation study: single-image pose on the synthetic world", fontsize=10)
+    title = "Ablation study: single-image pose on the synthetic world"
+    if several_seeds:
+        title += f"\nmean \u00b1 std over seeds {', '.join(str(s) for s in seeds)}; x: worst seed"
+    ax.set_title(title, fontsize=10)
     ax.legend(fontsize=7, loc="upper right")
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
@@ -759,7 +1007,7 @@ def _base_value(settings: SweepSettings, *keys: str) -> Any:
 
 
 def _rows_wall(results: Sequence[dict[str, Any]]) -> float:
-    """Training + evaluation seconds of the rows that ran (aliases not counted twice)."""
+    """Training + evaluation seconds of the runs that ran (aliases not counted twice)."""
     return sum(
         (r.get("train_wall_s") or 0.0) + (r.get("eval_wall_s") or 0.0)
         for r in results
@@ -767,20 +1015,100 @@ def _rows_wall(results: Sequence[dict[str, Any]]) -> float:
     )
 
 
+def _deg(value: float | None) -> str:
+    return "-" if value is None else f"{value:.1f} deg"
+
+
+def _runs_md(results: Sequence[dict[str, Any]], with_seed: bool) -> list[str]:
+    """The per-run Markdown table (with a seed column when the sweep has several)."""
+    seed_head, seed_rule = ("seed | ", "---|") if with_seed else ("", "")
+    lines = [
+        f"| row | {seed_head}val Acc@30 | val asym. | val median | val Acc@15 | val PnP fail | "
+        "held-out cat. Acc@30 | held-out median | frame agreement | train time | steps |",
+        f"|---|{seed_rule}---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        seed = f"{r.get('seed')} | " if with_seed else ""
+        if r["status"] != "ok":
+            lines.append(
+                f"| {r['row']} | {seed}failed: {r.get('error')} |  |  |  |  |  |  |  |  |  |"
+            )
+            continue
+        v, h = r["splits"]["val"], r["splits"]["heldout"]
+        name = r["row"] + (f" (= {r['same_as']})" if r.get("same_as") else "")
+        lines.append(
+            f"| {name} | {seed}{_pct(v['acc30'])} | {_pct(v['acc30_asymmetric'])} | "
+            f"{_deg(v['median_deg'])} | {_pct(v['acc15'])} | {_pct(v['pnp_failure_rate'])} | "
+            f"{_pct(h['acc30'])} | {_deg(h['median_deg'])} | {_pct(r.get('frame_agree30'))} | "
+            f"{_fmt_duration(r['train_wall_s'] or 0)} | {r.get('steps')} |"
+        )
+    return lines
+
+
+def _stats_md(results: Sequence[dict[str, Any]]) -> list[str]:
+    """The Markdown table of mean ± std and the worst seed per row (:func:`aggregate`)."""
+    lines = _seeded_lines(results)
+
+    def cell(stats: SeedStats, key: str, percent: bool) -> str:
+        mean, std, worst = stats.mean[key], stats.std[key], stats.worst[key]
+        if mean is None or worst is None:
+            return "-"
+        scale, unit = (100.0, "%") if percent else (1.0, " deg")
+        spread = "" if std is None else f" \u00b1 {scale * std:.1f}"
+        return (
+            f"{scale * mean:.1f}{spread}{unit} "
+            f"(worst {scale * worst:.1f}{unit}, seed {stats.worst_seed[key]})"
+        )
+
+    out = [
+        "| row | seeds | val Acc@30 | val asym. | val median | held-out cat. Acc@30 | "
+        "held-out median | frame agreement | train time (mean) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for row in dict.fromkeys(r["row"] for r in results):
+        runs = [r for r in results if r["row"] == row]
+        v, h = (
+            aggregate([ln for ln in lines if ln["row"] == row and ln["split"] == split])
+            for split in SPLITS
+        )
+        same_as = next((r["same_as"] for r in runs if r.get("same_as")), None)
+        name = row + (f" (= {same_as})" if same_as else "")
+        if v.n == 0:
+            out.append(f"| {name} | 0/{len(runs)} | failed |  |  |  |  |  |  |")
+            continue
+        cells = [
+            f"{v.n}/{len(runs)}",
+            cell(v, "acc30", True),
+            cell(v, "acc30_asymmetric", True),
+            cell(v, "median_deg", False),
+            cell(h, "acc30", True),
+            cell(h, "median_deg", False),
+            cell(v, "frame_agree30", True),
+            _fmt_duration(v.mean["train_wall_s"] or 0),
+        ]
+        out.append(f"| {name} | {' | '.join(cells)} |")
+    return out
+
+
 def _summary_md(
     results: Sequence[dict[str, Any]], settings: SweepSettings, total_s: float, data_prep_s: float
 ) -> str:
     steps = {r.get("steps") for r in results if r.get("steps") is not None}
     budget = settings.max_steps or _base_value(settings, "trainer", "max_steps")
-    seed = settings.seed if settings.seed is not None else _base_value(settings, "seed_everything")
+    several = len(settings.seeds) > 1
+    if several:
+        seeds = "seeds = " + ", ".join(str(s) for s in settings.seeds)
+    else:
+        seed = settings.seeds[0]
+        seeds = f"seed = {seed if seed is not None else _base_value(settings, 'seed_everything')}"
     head = [
         "# Ablation study",
         "",
         f"Base `{_display(settings.base)}`"
         + "".join(f" + `{_display(p)}`" for p in settings.overrides)
         + f"; budget max_steps = {budget}"
-        + f" (steps run: {', '.join(str(s) for s in sorted(steps)) or '-'}); seed = "
-        + f"{seed}.",
+        + f" (steps run: {', '.join(str(s) for s in sorted(steps)) or '-'}); "
+        + f"{seeds}.",
         f"Evaluation: last checkpoint, up to {settings.eval_limit or 'all'} groups per split "
         f"(all views), convention mapping fitted on up to {settings.mapping_limit or 'all'} "
         "training groups; symmetry-aware error of the mapped predictions.",
@@ -788,52 +1116,51 @@ def _summary_md(
         f"{_fmt_duration(data_prep_s)}; the rows' own training + evaluation: "
         f"{_fmt_duration(_rows_wall(results))} (kept across --resume).",
         "",
-        "| row | val Acc@30 | val asym. | val median | val Acc@15 | val PnP fail | "
-        "held-out cat. Acc@30 | held-out median | frame agreement | train time | steps |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    body = []
-    for r in results:
-        if r["status"] != "ok":
-            body.append(f"| {r['row']} | failed: {r.get('error')} |  |  |  |  |  |  |  |  |  |")
-            continue
-        v, h = r["splits"]["val"], r["splits"]["heldout"]
-
-        def deg(value: float | None) -> str:
-            return "-" if value is None else f"{value:.1f} deg"
-
-        name = r["row"] + (f" (= {r['same_as']})" if r.get("same_as") else "")
-        body.append(
-            f"| {name} | {_pct(v['acc30'])} | {_pct(v['acc30_asymmetric'])} | "
-            f"{deg(v['median_deg'])} | {_pct(v['acc15'])} | {_pct(v['pnp_failure_rate'])} | "
-            f"{_pct(h['acc30'])} | {deg(h['median_deg'])} | {_pct(r.get('frame_agree30'))} | "
-            f"{_fmt_duration(r['train_wall_s'] or 0)} | {r.get('steps')} |"
-        )
+    if several:
+        head += [
+            "Over the seeds that finished: mean \u00b1 sample standard deviation, and the worst "
+            "seed (the lowest accuracy or agreement, the highest median error).",
+            "",
+            *_stats_md(results),
+            "",
+            "Per seed:",
+            "",
+        ]
     tail = ["", "![Acc@30 per row](table.png)", ""]
-    return "\n".join(head + body + tail)
+    return "\n".join(head + _runs_md(results, several) + tail)
 
 
 def write_outputs(
     results: Sequence[dict[str, Any]], settings: SweepSettings, total_s: float, data_prep_s: float
 ) -> None:
-    """Write ``table.csv``, ``table.png``, ``summary.md`` and ``sweep.json`` into ``OUT``."""
+    """Write ``table.csv``, ``table.png``, ``summary.md``, ``study.json`` and ``sweep.json``
+    into ``OUT``."""
     out = settings.out
-    _write_table(out / "table.csv", table_lines(results))
-    _plot(out / "table.png", results)
+    several = len(settings.seeds) > 1
+    if several:
+        _write_table(out / "table.csv", seed_table_lines(results), SEED_TABLE_COLUMNS)
+    else:
+        _write_table(out / "table.csv", table_lines(results))
+    _plot(out / "table.png", results, several)
     (out / "summary.md").write_text(_summary_md(results, settings, total_s, data_prep_s))
+    _write_json(
+        out / "study.json", study_records(results, _base_value(settings, "seed_everything"))
+    )
     _write_json(
         out / "sweep.json",
         {
             "base": _display(settings.base),
             "overrides": [_display(p) for p in settings.overrides],
             "max_steps": settings.max_steps,
-            "seed": settings.seed,
+            "seed": None if several else settings.seeds[0],
+            "seeds": list(settings.seeds),
             "eval_limit": settings.eval_limit,
             "mapping_limit": settings.mapping_limit,
             "total_wall_s": total_s,
             "data_prep_s": data_prep_s,
             "rows": [
-                {k: r.get(k) for k in ("row", "status", "error", "same_as", "command")}
+                {k: r.get(k) for k in ("row", "seed", "status", "error", "same_as", "command")}
                 for r in results
             ],
         },
@@ -848,12 +1175,42 @@ def _positive(text: str) -> int:
     return value
 
 
+MAX_SEED = 2**32 - 1  # the range seed_everything accepts
+
+
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """``--seeds``: a comma list of distinct seeds, e.g. ``"0,1,2"`` -> ``(0, 1, 2)``.
+
+    Raises:
+        argparse.ArgumentTypeError: an empty list or item, a non-integer, a seed outside
+            ``0 .. 2**32 - 1``, a repeated seed.
+    """
+    items = [item.strip() for item in text.split(",")]
+    if not any(items):
+        raise argparse.ArgumentTypeError("expected a comma list of seeds, e.g. 0,1,2")
+    seeds: list[int] = []
+    for item in items:
+        if not item:
+            raise argparse.ArgumentTypeError(f"empty item in {text!r}")
+        try:
+            seed = int(item)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{item!r} is not an integer seed") from None
+        if not 0 <= seed <= MAX_SEED:
+            raise argparse.ArgumentTypeError(f"seed {seed} is outside 0..{MAX_SEED}")
+        if seed in seeds:
+            raise argparse.ArgumentTypeError(f"seed {seed} is given twice")
+        seeds.append(seed)
+    return tuple(seeds)
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = OneLineArgumentParser(
         prog="python -m lightning_canon.sweep",
         description=(
-            "Train every ablation row under one budget and seed, evaluate each on held-out "
-            "instances and held-out categories, and write table.csv, table.png, summary.md."
+            "Train every ablation row under one budget at one or more seeds, evaluate each "
+            "run on held-out instances and held-out categories, and write table.csv, "
+            "table.png, summary.md, study.json."
         ),
         epilog="Exit codes: 0 every row finished, 1 a row failed, 2 bad arguments.",
     )
@@ -868,7 +1225,15 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--rows", default=None, help="comma list of rows to run (default: all)")
     parser.add_argument("--max-steps", type=_positive, default=None, help="training budget")
-    parser.add_argument("--seed", type=int, default=None, help="seed_everything for every row")
+    seed = parser.add_mutually_exclusive_group()
+    seed.add_argument("--seed", type=int, default=None, help="seed_everything for every row")
+    seed.add_argument(
+        "--seeds",
+        type=parse_seeds,
+        default=None,
+        help="comma list of seeds, every row run at each (e.g. 0,1,2); run folders "
+        "OUT/<row>/seed<S> when more than one",
+    )
     parser.add_argument(
         "--override",
         action="append",
@@ -890,7 +1255,9 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--dry-run", action="store_true", help="list rows and commands only")
     parser.add_argument(
-        "--resume", action="store_true", help="skip rows already finished with the same command"
+        "--resume",
+        action="store_true",
+        help="skip runs (row, seed) already finished with the same command",
     )
     return parser
 
@@ -915,20 +1282,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         out=args.out,
         overrides=tuple(args.override),
         max_steps=args.max_steps,
-        seed=args.seed,
+        seeds=args.seeds or (args.seed,),
         eval_limit=args.eval_limit,
         mapping_limit=args.mapping_limit,
         row_timeout=args.row_timeout,
     )
     if args.dry_run:
-        _say(f"{len(rows)} rows, {sum(r.same_as is None for r in rows)} training run(s):")
-        for i, row in enumerate(rows, start=1):
+        seeds = settings.seeds
+        runs = [(row, seed) for seed in seeds for row in rows]
+        trainings = sum(row.same_as is None for row, _ in runs)
+        at = f" at {len(seeds)} seeds" if len(seeds) > 1 else ""
+        _say(f"{len(rows)} rows{at}, {trainings} training run(s):")
+        for i, (row, seed) in enumerate(runs, start=1):
+            prefix = f"[{i}/{len(runs)}] {_label(settings, row.name, seed)}"
             if row.same_as is not None:
-                _say(
-                    f"[{i}/{len(rows)}] {row.name}: reuses {row.same_as} (its diff changes nothing)"
-                )
+                _say(f"{prefix}: reuses {row.same_as} (its diff changes nothing)")
             else:
-                _say(f"[{i}/{len(rows)}] {row.name}: {shlex.join(row_command(row, settings))}")
+                _say(f"{prefix}: {shlex.join(row_command(row, settings, seed))}")
         _say(
             f"then each run's last checkpoint is evaluated on {', '.join(SPLITS)} (up to "
             f"{settings.eval_limit} groups) with the mapping from up to {settings.mapping_limit} "

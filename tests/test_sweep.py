@@ -2,7 +2,8 @@
 
 The real run stacks a tiny network and a tiny synthetic dataset in ``tmp_path`` onto
 ``configs/study.yaml`` (as ``tests/training/test_cli.py`` does onto the demo) and trains each
-row for 3 steps through the real entry point, in subprocesses.
+row for 3 steps through the real entry point, in subprocesses. The tests of sweeps at several
+seeds run in-process with training and evaluation replaced by fakes of known results.
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import io
+import json
 import os
 import subprocess
 import sys
@@ -18,7 +20,16 @@ from pathlib import Path
 import pytest
 import yaml
 
-from lightning_canon.sweep import TABLE_COLUMNS, main, plan_rows
+from lightning_canon import sweep
+from lightning_canon.sweep import (
+    SEED_TABLE_COLUMNS,
+    STUDY_RECORD_KEYS,
+    TABLE_COLUMNS,
+    aggregate,
+    main,
+    parse_seeds,
+    plan_rows,
+)
 from lightning_canon.training.cli import main as cli_main
 from tests.training.training_helpers import tiny_model_override
 
@@ -246,7 +257,312 @@ def test_frame_agreement_column_reads_the_last_logged_value(tmp_path):
     (run / "metrics.csv").write_text(
         "step,train/loss,val/frame_agree30\n10,1.0,\n499,,0.25\n510,0.9,\n999,,0.5\n"
     )
-    assert _last_logged(tmp_path, "full") == 0.5
-    assert _last_logged(tmp_path, "missing") is None
+    assert _last_logged(tmp_path / "full") == 0.5
+    assert _last_logged(tmp_path / "missing") is None
     (run / "metrics.csv").write_text("step,train/loss\n10,1.0\n")
-    assert _last_logged(tmp_path, "full") is None
+    assert _last_logged(tmp_path / "full") is None
+
+
+# ------------------------------------------------------------------ several seeds, with fakes
+# Known results: Acc@30 per (row, seed); median error and frame agreement per seed.
+FAKE_ACC30 = {
+    ("full", 0): 0.70,
+    ("full", 1): 0.62,
+    ("full", 2): 0.66,
+    ("k1", 0): 0.37,
+    ("k1", 1): 0.30,
+    ("k1", 2): 0.40,
+}
+FAKE_MEDIAN = {0: 18.0, 1: 24.0, 2: 21.0}
+FAKE_AGREEMENT = {0: 0.875, 1: 0.85, 2: 0.9}
+FAKE_SPLIT_OFFSET = {"val": 0.0, "heldout": -0.3}
+
+
+class FakeRuns:
+    """``_train`` and ``_evaluate`` of the sweep, replaced: a training writes what train.py
+    would leave (``config.yaml``, ``metrics.csv``) and exits 0 unless told to fail; the
+    evaluation returns :data:`FAKE_ACC30` for the run's row and seed."""
+
+    def __init__(self) -> None:
+        self.trained: list[tuple[str, int | None]] = []
+        self.fail: set[tuple[str, int | None]] = set()
+
+    @staticmethod
+    def _row_seed(cmd: list[str]) -> tuple[str, int | None]:
+        root = Path(cmd[cmd.index("--trainer.default_root_dir") + 1])
+        seed = int(cmd[cmd.index("--seed_everything") + 1]) if "--seed_everything" in cmd else None
+        return (root.parent.name if root.name.startswith("seed") else root.name), seed
+
+    def train(self, row_dir: Path, settings, cmd: list[str]) -> tuple[int, float]:
+        row, seed = self._row_seed(cmd)
+        self.trained.append((row, seed))
+        row_dir.mkdir(parents=True, exist_ok=True)
+        (row_dir / "train.log").write_text("$ " + " ".join(cmd) + "\n")
+        if (row, seed) in self.fail:
+            return 1, 1.0
+        run = row_dir / "train" / "run"
+        run.mkdir(parents=True, exist_ok=True)
+        (run / "config.yaml").write_text(yaml.safe_dump({"row": row, "seed": seed}))
+        agreement = FAKE_AGREEMENT[0 if seed is None else seed]
+        (run / "metrics.csv").write_text(f"step,val/frame_agree30\n3,{agreement}\n")
+        return 0, 10.0 + (seed or 0)
+
+    @staticmethod
+    def evaluate(row_dir: Path, settings, config: dict) -> dict:
+        seed = 0 if config["seed"] is None else config["seed"]
+        acc = FAKE_ACC30[config["row"], seed]
+        return {
+            split: {
+                "acc30": acc + offset,
+                "acc30_asymmetric": acc + offset - 0.05,
+                "acc30_sym0": 1.0 if split == "val" else None,
+                "acc30_sym2": None,
+                "acc30_sym4": None,
+                "category_mean_acc30": acc + offset,
+                "median_deg": FAKE_MEDIAN[seed] - 10 * offset,
+                "acc15": (acc + offset) / 2,
+                "pnp_failure_rate": 0.0,
+                "num_images": 8,
+                "global_step": 3,
+            }
+            for split, offset in FAKE_SPLIT_OFFSET.items()
+        }
+
+
+@pytest.fixture
+def fake_runs(monkeypatch) -> FakeRuns:
+    fakes = FakeRuns()
+    monkeypatch.chdir(REPO)
+    monkeypatch.setattr(sweep, "_prepare_data", lambda settings: 0.0)
+    monkeypatch.setattr(sweep, "_train", fakes.train)
+    monkeypatch.setattr(sweep, "_evaluate", fakes.evaluate)
+    return fakes
+
+
+def _fake_sweep(out: Path, rows: str, *args: str) -> int:
+    argv = ["--base", "configs/study.yaml", "--grid", "configs/ablations/", "--out", str(out)]
+    return main([*argv, "--rows", rows, *args])
+
+
+def _csv(path: Path) -> tuple[tuple[str, ...], list[dict[str, str]]]:
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        return tuple(reader.fieldnames or ()), list(reader)
+
+
+def test_seeds_parse_as_a_comma_list():
+    assert parse_seeds("0,1,2") == (0, 1, 2)
+    assert parse_seeds(" 7 , 3 ") == (7, 3)
+    assert parse_seeds("5") == (5,)
+
+
+@pytest.mark.parametrize(
+    "value, message",
+    [
+        ("", "expected a comma list of seeds"),
+        (",", "expected a comma list of seeds"),
+        ("0,,1", "empty item in '0,,1'"),
+        ("0,a", "'a' is not an integer seed"),
+        ("1.5", "'1.5' is not an integer seed"),
+        ("-1", "seed -1 is outside 0..4294967295"),
+        ("4294967296", "outside 0..4294967295"),
+        ("0,1,0", "seed 0 is given twice"),
+    ],
+)
+def test_bad_seeds_are_one_line_and_exit_2(value, message, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(REPO)
+    out = tmp_path / "study"
+    assert _fake_sweep(out, "full", f"--seeds={value}", "--dry-run") == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "error: argument --seeds: " in err and message in err, err
+    assert not out.exists()
+
+
+def test_seed_and_seeds_together_are_refused(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(REPO)
+    assert _fake_sweep(tmp_path / "s", "full", "--seed", "1", "--seeds", "0,1", "--dry-run") == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "not allowed with argument" in err, err
+
+
+def test_dry_run_lists_every_row_at_every_seed(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(REPO)
+    out = tmp_path / "headline"
+    assert _fake_sweep(out, "full,no_alignment,k1", "--seeds", "0,1,2", "--dry-run") == 0
+    lines = [x for x in capsys.readouterr().out.splitlines() if x[:1] == "["]
+    assert len(lines) == 9
+    for i, (seed, row) in enumerate(
+        (s, r) for s in (0, 1, 2) for r in ("full", "no_alignment", "k1")
+    ):
+        assert lines[i].startswith(f"[{i + 1}/9] {row} (seed {seed}): ")
+        assert f"--seed_everything {seed} " in lines[i]
+        assert f"--trainer.default_root_dir {out / row / f'seed{seed}'} " in lines[i]
+    assert not out.exists()
+
+
+def test_every_row_runs_at_every_seed_in_its_own_folder_and_resumes_per_seed(
+    fake_runs, tmp_path, capsys
+):
+    out = tmp_path / "study"
+    fake_runs.fail = {("k1", 2)}
+    assert _fake_sweep(out, "full,k1,mesh_n6", "--seeds", "0,1,2") == 1  # one run failed
+    # Seed by seed; mesh_n6 (no change to the base) is never trained: it reuses full.
+    assert fake_runs.trained == [(r, s) for s in (0, 1, 2) for r in ("full", "k1")]
+    for seed in (0, 1, 2):
+        for row in ("full", "k1", "mesh_n6"):
+            result = json.loads((out / row / f"seed{seed}" / "result.json").read_text())
+            assert result["row"] == row and result["seed"] == seed
+            assert result["status"] == ("failed" if (row, seed) == ("k1", 2) else "ok")
+        alias = json.loads((out / "mesh_n6" / f"seed{seed}" / "result.json").read_text())
+        assert alias["same_as"] == "full"
+        assert alias["splits"]["val"]["acc30"] == FAKE_ACC30["full", seed]
+        assert (out / "mesh_n6" / f"seed{seed}" / "config.yaml").read_text() == (
+            out / "full" / f"seed{seed}" / "config.yaml"
+        ).read_text()
+    assert not (out / "full" / "result.json").exists()
+    assert "[6/9] mesh_n6 (seed 1): same run as full" in capsys.readouterr().out
+
+    # --resume: only the failed run is retried.
+    fake_runs.trained.clear()
+    fake_runs.fail.clear()
+    assert _fake_sweep(out, "full,k1,mesh_n6", "--seeds", "0,1,2", "--resume") == 0
+    assert fake_runs.trained == [("k1", 2)]
+    log = capsys.readouterr().out
+    assert "[1/9] full (seed 0): skipped" in log and "[8/9] k1 (seed 2): training" in log
+
+    # A run whose result is gone is run again; one more seed adds its runs only.
+    fake_runs.trained.clear()
+    (out / "full" / "seed1" / "result.json").unlink()
+    assert _fake_sweep(out, "full,k1,mesh_n6", "--seeds", "0,1,2", "--resume") == 0
+    assert fake_runs.trained == [("full", 1)]
+    fake_runs.trained.clear()
+    FAKE_ACC30.update({("full", 3): 0.5, ("k1", 3): 0.2})
+    FAKE_MEDIAN[3], FAKE_AGREEMENT[3] = 30.0, 0.5
+    try:
+        assert _fake_sweep(out, "full,k1", "--seeds", "0,1,2,3", "--resume") == 0
+    finally:
+        for key in [("full", 3), ("k1", 3)]:
+            FAKE_ACC30.pop(key)
+        FAKE_MEDIAN.pop(3), FAKE_AGREEMENT.pop(3)
+    assert fake_runs.trained == [("full", 3), ("k1", 3)]
+
+
+def test_aggregate_gives_mean_std_and_worst_seed():
+    def line(seed, acc30, median, status="ok"):
+        return {"seed": seed, "status": status, "acc30": acc30, "median_deg": median}
+
+    stats = aggregate(
+        [line(0, 0.70, 18.0), line(1, 0.62, 24.0), line(2, 0.66, 21.0), line(3, 0.0, 90.0, "x")]
+    )
+    assert stats.n == 3  # the failed seed is left out
+    assert stats.mean["acc30"] == pytest.approx(0.66)
+    assert stats.std["acc30"] == pytest.approx(0.04)  # sample std: sqrt((0.04^2 + 0.04^2) / 2)
+    assert (stats.worst["acc30"], stats.worst_seed["acc30"]) == (0.62, 1)  # the lowest accuracy
+    assert stats.mean["median_deg"] == pytest.approx(21.0)
+    assert stats.std["median_deg"] == pytest.approx(3.0)
+    assert (stats.worst["median_deg"], stats.worst_seed["median_deg"]) == (24.0, 1)  # the highest
+    assert stats.mean["acc30_sym2"] is None and stats.worst_seed["acc30_sym2"] is None
+    single = aggregate([line(5, 0.5, 10.0)])
+    assert (single.n, single.mean["acc30"], single.std["acc30"]) == (1, 0.5, None)
+    assert single.worst_seed["acc30"] == 5
+
+
+def test_several_seeds_write_per_seed_and_aggregate_lines_summary_plot_and_study_json(
+    fake_runs, tmp_path
+):
+    out = tmp_path / "headline"
+    fake_runs.fail = {("k1", 1)}
+    assert _fake_sweep(out, "full,k1", "--seeds", "0,1,2") == 1
+    columns, lines = _csv(out / "table.csv")
+    assert columns == SEED_TABLE_COLUMNS
+    expected = [
+        (row, split, stat, seed)
+        for row in ("full", "k1")
+        for split in ("val", "heldout")
+        for stat, seed in [("seed", "0"), ("seed", "1"), ("seed", "2")]
+        + [(s, "") for s in sweep.STATS]
+    ]
+    assert [(ln["row"], ln["split"], ln["stat"], ln["seed"]) for ln in lines] == expected
+    by = {(ln["row"], ln["split"], ln["stat"], ln["seed"]): ln for ln in lines}
+    full_val = {s: by["full", "val", s, ""] for s in sweep.STATS}
+    assert float(full_val["mean"]["acc30"]) == pytest.approx(0.66)
+    assert float(full_val["std"]["acc30"]) == pytest.approx(0.04)
+    assert float(full_val["worst"]["acc30"]) == pytest.approx(0.62)
+    assert float(full_val["worst"]["median_deg"]) == pytest.approx(24.0)
+    assert float(full_val["mean"]["frame_agree30"]) == pytest.approx(0.875)
+    assert full_val["mean"]["n_seeds"] == "3" and full_val["mean"]["status"] == "ok"
+    assert full_val["mean"]["num_images"] == "8" and full_val["mean"]["steps"] == "3"
+    held = by["full", "heldout", "mean", ""]
+    assert float(held["acc30"]) == pytest.approx(0.36) and held["acc30_sym0"] == ""
+    k1 = {s: by["k1", "val", s, ""] for s in sweep.STATS}  # seed 1 failed: seeds 0 and 2
+    assert k1["mean"]["n_seeds"] == "2" and k1["mean"]["status"] == "failed at seed 1"
+    assert float(k1["mean"]["acc30"]) == pytest.approx(0.385)
+    assert float(k1["worst"]["acc30"]) == pytest.approx(0.37)
+    assert by["k1", "val", "seed", "1"]["status"].startswith("failed: training exited")
+
+    summary = (out / "summary.md").read_text()
+    assert "seeds = 0, 1, 2." in summary
+    assert "| full | 3/3 | 66.0 \u00b1 4.0% (worst 62.0%, seed 1) |" in summary
+    assert "21.0 \u00b1 3.0 deg (worst 24.0 deg, seed 1)" in summary
+    assert "| k1 | 2/3 | 38.5 \u00b1 2.1% (worst 37.0%, seed 0) |" in summary
+    assert "| full | 1 | 62.0% |" in summary  # the per-seed table
+    assert (out / "table.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    records = json.loads((out / "study.json").read_text())
+    assert [(r["row"], r["seed"], r["split"]) for r in records] == [
+        (row, seed, split)
+        for row in ("full", "k1")
+        for seed in (0, 1, 2)
+        for split in ("val", "heldout")
+    ]
+    assert all(tuple(r) == STUDY_RECORD_KEYS for r in records)
+    first = records[0]
+    assert first == {
+        "row": "full",
+        "seed": 0,
+        "split": "val",
+        "acc30": 0.70,
+        "acc30_asymmetric": pytest.approx(0.65),
+        "median_deg": 18.0,
+        "frame_agree30": 0.875,
+    }
+    assert records[1]["acc30"] == pytest.approx(0.40) and records[1]["median_deg"] == 21.0
+    failed = [r for r in records if (r["row"], r["seed"]) == ("k1", 1)]
+    assert all(r[k] is None for r in failed for k in STUDY_RECORD_KEYS[3:])
+    settings = json.loads((out / "sweep.json").read_text())
+    assert settings["seeds"] == [0, 1, 2] and settings["seed"] is None
+    assert [(r["row"], r["seed"]) for r in settings["rows"]] == [
+        (row, seed) for row in ("full", "k1") for seed in (0, 1, 2)
+    ]
+
+
+@pytest.mark.parametrize("seed_args", [["--seed", "4"], ["--seeds", "4"], []])
+def test_one_seed_keeps_the_one_seed_layout_and_table(fake_runs, tmp_path, seed_args):
+    FAKE_ACC30.update({("full", 4): 0.6, ("k1", 4): 0.3})
+    FAKE_MEDIAN[4], FAKE_AGREEMENT[4] = 20.0, 0.8
+    out = tmp_path / "study"
+    try:
+        assert _fake_sweep(out, "full,k1,mesh_n6", *seed_args) == 0
+    finally:
+        for key in [("full", 4), ("k1", 4)]:
+            FAKE_ACC30.pop(key)
+        FAKE_MEDIAN.pop(4), FAKE_AGREEMENT.pop(4)
+    seed = 4 if seed_args else None
+    assert fake_runs.trained == [("full", seed), ("k1", seed)]
+    for row in ("full", "k1", "mesh_n6"):
+        assert (out / row / "result.json").is_file() and (out / row / "config.yaml").is_file()
+        assert not list((out / row).glob("seed*"))
+    columns, lines = _csv(out / "table.csv")
+    assert columns == TABLE_COLUMNS
+    assert [(ln["row"], ln["split"]) for ln in lines] == [
+        (row, split) for row in ("full", "k1", "mesh_n6") for split in ("val", "heldout")
+    ]
+    summary = (out / "summary.md").read_text()
+    assert "\u00b1" not in summary and "Per seed" not in summary
+    assert "| full | 60.0% |" in summary if seed else "| full | 70.0% |" in summary
+    base_seed = sweep._load_yaml(STUDY)["seed_everything"]
+    records = json.loads((out / "study.json").read_text())
+    assert {r["seed"] for r in records} == {seed if seed is not None else base_seed}
+    assert len(records) == 6 and records[4]["row"] == "mesh_n6"
+    settings = json.loads((out / "sweep.json").read_text())
+    assert settings["seed"] == seed and settings["seeds"] == [seed]
