@@ -71,6 +71,7 @@ __all__ = [
     "STUDY_RECORD_KEYS",
     "TABLE_COLUMNS",
     "Row",
+    "SeedStats",
     "aggregate",
     "main",
     "parse_seeds",
@@ -927,9 +928,10 @@ PLOT_BARS = (
 )
 
 
-def _plot(path: Path, results: Sequence[dict[str, Any]], several_seeds: bool) -> None:
+def _plot(path: Path, results: Sequence[dict[str, Any]], seeds: Sequence[int | None]) -> None:
     """Grouped Acc@30 bars per row; with several seeds the bar is the mean, the error bar the
     std and a cross the worst seed."""
+    several_seeds = len(seeds) > 1
     # A bare Figure on the Agg canvas: no pyplot, no global backend switch.
     import numpy as np
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -980,7 +982,6 @@ def _plot(path: Path, results: Sequence[dict[str, Any]], several_seeds: bool) ->
     for i, name in enumerate(names):
         if all(r["status"] != "ok" for r in results if r["row"] == name):
             ax.text(i, 0.02, "failed", ha="center", va="bottom", rotation=90, color="red")
-    seeds = sorted({r.get("seed") for r in results}, key=str)
     ax.set_xticks(x, names, rotation=30, ha="right", fontsize=8)
     ax.set_ylim(0, 1)
     ax.set_ylabel("Acc@30 (symmetry-aware, mapped)")
@@ -1142,7 +1143,7 @@ def write_outputs(
         _write_table(out / "table.csv", seed_table_lines(results), SEED_TABLE_COLUMNS)
     else:
         _write_table(out / "table.csv", table_lines(results))
-    _plot(out / "table.png", results, several)
+    _plot(out / "table.png", results, settings.seeds)
     (out / "summary.md").write_text(_summary_md(results, settings, total_s, data_prep_s))
     _write_json(
         out / "study.json", study_records(results, _base_value(settings, "seed_everything"))

@@ -281,11 +281,14 @@ FAKE_SPLIT_OFFSET = {"val": 0.0, "heldout": -0.3}
 class FakeRuns:
     """``_train`` and ``_evaluate`` of the sweep, replaced: a training writes what train.py
     would leave (``config.yaml``, ``metrics.csv``) and exits 0 unless told to fail; the
-    evaluation returns :data:`FAKE_ACC30` for the run's row and seed."""
+    evaluation returns its copy of :data:`FAKE_ACC30` for the run's row and seed."""
 
     def __init__(self) -> None:
         self.trained: list[tuple[str, int | None]] = []
         self.fail: set[tuple[str, int | None]] = set()
+        self.acc30 = dict(FAKE_ACC30)
+        self.median = dict(FAKE_MEDIAN)
+        self.agreement = dict(FAKE_AGREEMENT)
 
     @staticmethod
     def _row_seed(cmd: list[str]) -> tuple[str, int | None]:
@@ -303,14 +306,13 @@ class FakeRuns:
         run = row_dir / "train" / "run"
         run.mkdir(parents=True, exist_ok=True)
         (run / "config.yaml").write_text(yaml.safe_dump({"row": row, "seed": seed}))
-        agreement = FAKE_AGREEMENT[0 if seed is None else seed]
+        agreement = self.agreement[0 if seed is None else seed]
         (run / "metrics.csv").write_text(f"step,val/frame_agree30\n3,{agreement}\n")
         return 0, 10.0 + (seed or 0)
 
-    @staticmethod
-    def evaluate(row_dir: Path, settings, config: dict) -> dict:
+    def evaluate(self, row_dir: Path, settings, config: dict) -> dict:
         seed = 0 if config["seed"] is None else config["seed"]
-        acc = FAKE_ACC30[config["row"], seed]
+        acc = self.acc30[config["row"], seed]
         return {
             split: {
                 "acc30": acc + offset,
@@ -319,7 +321,7 @@ class FakeRuns:
                 "acc30_sym2": None,
                 "acc30_sym4": None,
                 "category_mean_acc30": acc + offset,
-                "median_deg": FAKE_MEDIAN[seed] - 10 * offset,
+                "median_deg": self.median[seed] - 10 * offset,
                 "acc15": (acc + offset) / 2,
                 "pnp_failure_rate": 0.0,
                 "num_images": 8,
@@ -436,14 +438,9 @@ def test_every_row_runs_at_every_seed_in_its_own_folder_and_resumes_per_seed(
     assert _fake_sweep(out, "full,k1,mesh_n6", "--seeds", "0,1,2", "--resume") == 0
     assert fake_runs.trained == [("full", 1)]
     fake_runs.trained.clear()
-    FAKE_ACC30.update({("full", 3): 0.5, ("k1", 3): 0.2})
-    FAKE_MEDIAN[3], FAKE_AGREEMENT[3] = 30.0, 0.5
-    try:
-        assert _fake_sweep(out, "full,k1", "--seeds", "0,1,2,3", "--resume") == 0
-    finally:
-        for key in [("full", 3), ("k1", 3)]:
-            FAKE_ACC30.pop(key)
-        FAKE_MEDIAN.pop(3), FAKE_AGREEMENT.pop(3)
+    fake_runs.acc30.update({("full", 3): 0.5, ("k1", 3): 0.2})
+    fake_runs.median[3], fake_runs.agreement[3] = 30.0, 0.5
+    assert _fake_sweep(out, "full,k1", "--seeds", "0,1,2,3", "--resume") == 0
     assert fake_runs.trained == [("full", 3), ("k1", 3)]
 
 
@@ -538,15 +535,10 @@ def test_several_seeds_write_per_seed_and_aggregate_lines_summary_plot_and_study
 
 @pytest.mark.parametrize("seed_args", [["--seed", "4"], ["--seeds", "4"], []])
 def test_one_seed_keeps_the_one_seed_layout_and_table(fake_runs, tmp_path, seed_args):
-    FAKE_ACC30.update({("full", 4): 0.6, ("k1", 4): 0.3})
-    FAKE_MEDIAN[4], FAKE_AGREEMENT[4] = 20.0, 0.8
+    fake_runs.acc30.update({("full", 4): 0.6, ("k1", 4): 0.3})
+    fake_runs.median[4], fake_runs.agreement[4] = 20.0, 0.8
     out = tmp_path / "study"
-    try:
-        assert _fake_sweep(out, "full,k1,mesh_n6", *seed_args) == 0
-    finally:
-        for key in [("full", 4), ("k1", 4)]:
-            FAKE_ACC30.pop(key)
-        FAKE_MEDIAN.pop(4), FAKE_AGREEMENT.pop(4)
+    assert _fake_sweep(out, "full,k1,mesh_n6", *seed_args) == 0
     seed = 4 if seed_args else None
     assert fake_runs.trained == [("full", seed), ("k1", seed)]
     for row in ("full", "k1", "mesh_n6"):
