@@ -27,7 +27,7 @@ one subprocess::
 
 whose resolved ``config.yaml`` is copied to ``RUN/config.yaml``. Its last checkpoint (a
 fixed budget; no checkpoint is picked by a validation score) is evaluated with
-:func:`lightning_canon.evaluate.evaluate` on held-out instances (``data.val_shards``, split
+:func:`lightning_canon.eval.evaluation.evaluate` on held-out instances (``data.val_shards``, split
 ``val``) and on held-out categories (``data.heldout_shards``, split ``heldout``), with the
 convention mapping fitted on training sequences (``data.mapping_shards``). The numbers are the
 headline protocol: ``mapped`` predictions, symmetry-aware error.
@@ -494,7 +494,7 @@ def _split_metrics(report: dict[str, Any]) -> dict[str, Any]:
 def _evaluate(row_dir: Path, settings: SweepSettings, config: dict[str, Any]) -> dict[str, Any]:
     """Evaluate the run's last checkpoint on every split (module docstring)."""
     from lightning_canon.checkpoint import load_checkpoint
-    from lightning_canon.evaluate import evaluate
+    from lightning_canon.eval.evaluation import evaluate
 
     data = (config.get("data") or {}).get("init_args") or {}
     mapping = data.get("mapping_shards") or data.get("train_shards")

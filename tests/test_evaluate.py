@@ -19,6 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import inference_helpers  # noqa: E402
 
 from lightning_canon import evaluate as ev  # noqa: E402
+from lightning_canon.eval import evaluation  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SUMMARY_COLUMNS = [
@@ -142,8 +143,8 @@ def test_mapping_path_recovers_planted_conventions(world, tmp_path, monkeypatch)
     def fake_collect(checkpoint, shards, *args, desc="evaluate", **kwargs):
         return _planted(12, B, seed=0 if desc == "mapping set" else 1)
 
-    monkeypatch.setattr(ev, "collect_predictions", fake_collect)
-    loaded = ev.load_checkpoint(ckpt)
+    monkeypatch.setattr(evaluation, "collect_predictions", fake_collect)
+    loaded = evaluation.load_checkpoint(ckpt)
     out = tmp_path / "report"
     report = ev.evaluate(loaded, str(data), mapping_from=str(data), out=out, progress=False)
     failure = 1 / 12
@@ -270,12 +271,12 @@ def test_mask_threshold_and_untrained_baseline(world, tmp_path):
     assert none["pnp_failure_rate"] == 1.0 and none["mask_threshold"] == 0.5
     every = ev.evaluate(ckpt, str(data), progress=False, mask_threshold=0.0)
     assert every["pnp_failure_rate"] < 1.0 and every["mask_threshold"] == 0.0
-    with pytest.raises(ev.InputError, match="mask-threshold"):
+    with pytest.raises(evaluation.InputError, match="mask-threshold"):
         ev.evaluate(ckpt, str(data), progress=False, mask_threshold=1.0)
     # --untrained: the same architecture at a fresh random init, not the stored weights.
-    trained = ev.load_checkpoint(ckpt)
-    fresh = ev._untrained_copy(trained, seed=3, device="cpu")
-    again = ev._untrained_copy(trained, seed=3, device="cpu")
+    trained = evaluation.load_checkpoint(ckpt)
+    fresh = evaluation._untrained_copy(trained, seed=3, device="cpu")
+    again = evaluation._untrained_copy(trained, seed=3, device="cpu")
     ref, new, same = (m.module.state_dict() for m in (trained, fresh, again))
     assert ref.keys() == new.keys()
     weights = [k for k, v in ref.items() if v.is_floating_point() and v.ndim >= 2]
@@ -288,7 +289,7 @@ def test_mask_threshold_and_untrained_baseline(world, tmp_path):
 
 def test_mask_threshold_leaves_a_callers_checkpoint_as_it_was(world):
     ckpt, data = world
-    loaded = ev.load_checkpoint(ckpt)
+    loaded = evaluation.load_checkpoint(ckpt)
     before = float(loaded.module.hparams.mask_threshold)
     readout = loaded.module.readout
     report = ev.evaluate(loaded, str(data), progress=False, mask_threshold=0.0, readout="argmax")
@@ -325,9 +326,11 @@ def test_validation_and_evaluate_score_the_same_predictions(world, monkeypatch):
 
     test_cats = {**B, "bus": B["car"]}  # bus: not in the mapping set
     sets = {"mapping set": views(0, B), "evaluate": views(1, test_cats)}
-    monkeypatch.setattr(ev, "collect_predictions", lambda *a, desc="evaluate", **k: sets[desc])
+    monkeypatch.setattr(
+        evaluation, "collect_predictions", lambda *a, desc="evaluate", **k: sets[desc]
+    )
     report = ev.evaluate(
-        ev.load_checkpoint(ckpt), str(data), mapping_from=str(data), progress=False
+        evaluation.load_checkpoint(ckpt), str(data), mapping_from=str(data), progress=False
     )
 
     cb = PnPValidation()

@@ -1,7 +1,7 @@
 """The evaluation protocol: one scoring path for validation and the ``evaluate`` command.
 
 Both :class:`~lightning_canon.training.callbacks.PnPValidation` and
-:func:`lightning_canon.evaluate.evaluate` score single-view poses with these functions
+:func:`lightning_canon.eval.evaluation.evaluate` score single-view poses with these functions
 (docs/design.md section 10):
 
 1. :func:`fit_mappings`: one convention mapping ``B_c`` per category, ``R_gt ~ R_pred @ B_c``,

@@ -16,7 +16,7 @@ import pytest
 import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
-from lightning_canon import evaluate
+from lightning_canon.eval import evaluation as evaluate
 from lightning_canon.eval.mapping import convention_mapping, fit_category_mappings
 from lightning_canon.eval.protocol import PosePredictions, fit_mappings
 from lightning_canon.geometry.rotations import (
