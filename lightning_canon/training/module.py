@@ -200,6 +200,18 @@ class CanonModule(LightningModule):
         self.readout = readout
         # Last step's targets for image logging (references only; no copies, no syncs).
         self.last_targets: dict[str, Tensor] = {}
+        self._saved_step = 0
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Remember the step the weights were saved at (:attr:`alignment_step`)."""
+        self._saved_step = int(checkpoint.get("global_step", 0))
+
+    @property
+    def alignment_step(self) -> int:
+        """The step the aligner runs at: the trainer's; outside a trainer, the step of the
+        loaded checkpoint, so that a sequence is aligned as validation at that step aligned it
+        (the identity before the aligner's ``start_step``, and the same RANSAC draws)."""
+        return self.global_step if self._trainer is not None else self._saved_step
 
     @property
     def num_vertices(self) -> int:
@@ -260,7 +272,7 @@ class CanonModule(LightningModule):
                 self.vertices,
                 seq.points.view(B, V, h, w, 3),
                 (seq.mask & valid).view(B, V, h, w),
-                step=self.global_step,
+                step=self.alignment_step,
                 log_probs=None if log_probs is None else log_probs.view(B, V, M, h, w),
                 probs=None if probs is None else probs.view(B, V, M, h, w),
             )
