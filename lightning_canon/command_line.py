@@ -14,7 +14,7 @@ import argparse
 import sys
 import tempfile
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import NoReturn
 
@@ -26,7 +26,9 @@ __all__ = [
     "OneLineArgumentParser",
     "check_device",
     "check_output_folder",
+    "add_checkpoint_arguments",
     "one_line",
+    "run_command",
     "run_guarded",
 ]
 
@@ -132,3 +134,30 @@ def check_output_folder(out: str | Path, flag: str = "--out") -> Path:
     except OSError as exn:
         raise InputError(f"{flag} {out}: cannot write in {existing} ({exn.strerror})") from None
     return out
+
+
+def add_checkpoint_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags every tool that runs a checkpoint shares: ``--device``, ``--trust-checkpoint``
+    and ``--debug``."""
+    parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    parser.add_argument(
+        "--trust-checkpoint",
+        action="store_true",
+        help="allow checkpoints that need full unpickling (can run code)",
+    )
+    parser.add_argument("--debug", action="store_true", help="show tracebacks")
+
+
+def run_command(
+    parser: argparse.ArgumentParser,
+    argv: Sequence[str] | None,
+    body: Callable[[argparse.Namespace], int],
+) -> int:
+    """Parse ``argv`` (default: ``sys.argv[1:]``) and run ``body(args)`` under
+    :func:`run_guarded`; ``--help`` and usage errors (already one line) return their code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exit_:
+        return int(exit_.code or 0)
+    return run_guarded(lambda: body(args), "--debug" in argv)

@@ -21,7 +21,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-from lightning_canon.command_line import EXIT_BAD_INPUT, EXIT_OK, OneLineArgumentParser, run_guarded
+from lightning_canon.command_line import EXIT_BAD_INPUT, EXIT_OK, OneLineArgumentParser, run_command
 from lightning_canon.eval.evaluation import (
     collect_predictions,
     evaluate,
@@ -134,14 +134,8 @@ def _print_summary(report: dict[str, Any]) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit code (see the module docstring)."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    debug = "--debug" in argv
-    try:
-        args = _parser().parse_args(argv)
-    except SystemExit as exit_:  # --help, or a usage error already printed as one line
-        return int(exit_.code or 0)
 
-    def body() -> int:
+    def body(args: argparse.Namespace) -> int:
         report = evaluate(
             args.ckpt,
             args.data,
@@ -165,7 +159,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         _print_summary(report)
         return EXIT_OK
 
-    return run_guarded(body, debug)
+    return run_command(_parser(), argv, body)
 
 
 if __name__ == "__main__":

@@ -21,7 +21,12 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from lightning_canon.command_line import EXIT_OK, OneLineArgumentParser, run_guarded
+from lightning_canon.command_line import (
+    EXIT_OK,
+    OneLineArgumentParser,
+    add_checkpoint_arguments,
+    run_command,
+)
 from lightning_canon.eval.frames import frames_report, print_report
 
 
@@ -41,26 +46,14 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", required=True, help="output PNG (the JSON goes beside it)")
     parser.add_argument("--limit", type=int, help="at most N sequences")
     parser.add_argument("--batch-size", type=int, default=8, help="sequences per batch")
-    parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
-    parser.add_argument(
-        "--trust-checkpoint",
-        action="store_true",
-        help="allow checkpoints that need full unpickling (can run code)",
-    )
-    parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    add_checkpoint_arguments(parser)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit code (see the module docstring)."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    debug = "--debug" in argv
-    try:
-        args = _parser().parse_args(argv)
-    except SystemExit as exit_:  # --help, or a usage error already printed as one line
-        return int(exit_.code or 0)
 
-    def body() -> int:
+    def body(args: argparse.Namespace) -> int:
         report = frames_report(
             args.ckpt,
             args.data,
@@ -73,7 +66,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print_report(report)
         return EXIT_OK
 
-    return run_guarded(body, debug)
+    return run_command(_parser(), argv, body)
 
 
 if __name__ == "__main__":

@@ -69,10 +69,11 @@ from lightning_canon.command_line import (
     EXIT_OK,
     InputError,
     OneLineArgumentParser,
+    add_checkpoint_arguments,
     check_device,
     check_output_folder,
     one_line,
-    run_guarded,
+    run_command,
 )
 from lightning_canon.viz import draw_axes
 
@@ -639,13 +640,7 @@ def _parser() -> argparse.ArgumentParser:
         default=DEFAULT_MAX_PIXELS,
         help=f"refuse larger images (default {DEFAULT_MAX_PIXELS})",
     )
-    parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
-    parser.add_argument(
-        "--trust-checkpoint",
-        action="store_true",
-        help="allow checkpoints that need full unpickling (can run code)",
-    )
-    parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    add_checkpoint_arguments(parser)
     return parser
 
 
@@ -809,13 +804,7 @@ def run_cli(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit code (see the module docstring)."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    debug = "--debug" in argv
-    try:
-        args = _parser().parse_args(argv)
-    except SystemExit as exit_:  # --help, or a usage error already printed as one line
-        return int(exit_.code or 0)
-    return run_guarded(lambda: run_cli(args), debug)
+    return run_command(_parser(), argv, run_cli)
 
 
 if __name__ == "__main__":
