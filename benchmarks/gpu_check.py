@@ -464,9 +464,9 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     try:
         out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".gpu_check_write_test"
-        probe.write_text("")
-        probe.unlink()
+        marker = out / ".gpu_check_write_test"
+        marker.write_text("")
+        marker.unlink()
     except OSError as error:
         print(f"gpu_check: cannot write to --out {out}: {error.strerror or error}", file=sys.stderr)
         return 2

@@ -176,10 +176,10 @@ def _orbit(
 
     # Apparent extent scales like 1 / distance: measure it at distance 1 from a far camera.
     radius = float(np.linalg.norm(vertices, axis=1).max())
-    probe = 10.0 * radius
-    x_cam = vertices[None] @ R.transpose(0, 2, 1) + probe * np.array([0.0, 0.0, 1.0])  # (F, N, 3)
+    far = 10.0 * radius
+    x_cam = vertices[None] @ R.transpose(0, 2, 1) + far * np.array([0.0, 0.0, 1.0])  # (F, N, 3)
     uv = x_cam[..., :2] / x_cam[..., 2:]
-    extent = (uv.max(1) - uv.min(1)).max(1).mean() * probe  # at unit distance, in focal units
+    extent = (uv.max(1) - uv.min(1)).max(1).mean() * far  # at unit distance, in focal units
     fill = rng.uniform(0.45, 0.8)
     dist = max(extent * focal / (fill * size), 1.5 * radius)
     centres = (dist * breathe)[:, None] * directions

@@ -234,7 +234,7 @@ def _fsync_dir(folder: Path) -> None:
 
 
 def _process_alive(pid: int) -> bool:
-    if os.name != "posix":  # no signal-0 probe: keep the file
+    if os.name != "posix":  # no signal-0 liveness check: keep the file
         return True
     try:
         os.kill(pid, 0)
