@@ -1,9 +1,11 @@
 """The demo training step broken down, the network's achieved FLOP/s, and the matmul peak.
 
 The step is measured from the outside, on a real batch of the real DataModule at the demo
-settings (``configs/demo.yaml``), by calling the pieces ``CanonModule.compute_losses`` is made
-of, each timed alone as the median of ``repeats`` runs of process CPU time (one intra-op
-thread by default, so that CPU time equals the single-core time however loaded the machine):
+settings (``configs/demo.yaml``), with the host allocator set up as ``train.py`` sets it
+(:func:`lightning_canon.host_memory.retain_freed_memory`), by calling the pieces
+``CanonModule.compute_losses`` is made of, each timed alone as the median of ``repeats`` runs
+of process CPU time (one intra-op thread by default, so that CPU time equals the single-core
+time however loaded the machine):
 
 - ``network``: ``net(images, vertices)`` forward, then backward from the two outputs with fixed
   upstream gradients (the loss's own backward is in ``labels_loss``);
@@ -32,6 +34,8 @@ from typing import Any
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
+
+from lightning_canon.host_memory import retain_freed_memory
 
 DEMO_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "demo.yaml"
 
@@ -352,6 +356,7 @@ def bench_step(
         ``threads``, batch shapes.
     """
     config = config or load_config()
+    retain_freed_memory()  # as train.py runs the step
     torch.manual_seed(seed)
     module = build_module(config, **(model_overrides or {}))
     module.train()

@@ -35,7 +35,7 @@ from lightning_canon.geometry.pnp import (
     solve_pnp,
     solve_pnp_batch,
 )
-from lightning_canon.geometry.rasterize import Raster, rasterize
+from lightning_canon.geometry.rasterize import BoxRender, Raster, rasterize, render_box
 from lightning_canon.geometry.rotations import (
     geodesic_deg,
     matrix_to_rotation_6d,
@@ -60,6 +60,7 @@ __all__ = [
     "PCAFrame",
     "PnPBatchResult",
     "PnPResult",
+    "BoxRender",
     "RansacWahbaResult",
     "Raster",
     "WahbaResult",
@@ -82,6 +83,7 @@ __all__ = [
     "random_rotation",
     "ransac_wahba",
     "rasterize",
+    "render_box",
     "resize_camera",
     "rotate_camera_inplane",
     "rotation_6d_to_matrix",

@@ -27,7 +27,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-__all__ = ["Raster", "rasterize"]
+__all__ = ["BoxRender", "Raster", "rasterize", "render_box"]
 
 # Projected row ranges of triangles in front of the camera are widened by this many pixels so
 # that rounding in the projection never drops a row; the exact per-row test decides coverage.
@@ -424,3 +424,97 @@ def rasterize(
                     max(width, max_candidates),
                 )
     return _interpolate(keys, q, vertices, faces, (height, width))
+
+
+class BoxRender(NamedTuple):
+    """Per-pixel render of an axis-aligned box; every field is batched over B cameras.
+
+    Attributes:
+        points: (B, H, W, 3) surface point in the box frame (zeros where empty).
+        mask: (B, H, W) bool, True where the box is seen.
+        depth: (B, H, W) camera-frame z of the surface point (0 where empty).
+    """
+
+    points: Tensor
+    mask: Tensor
+    depth: Tensor
+
+
+def render_box(
+    half_extent: float,
+    K: Tensor,
+    R: Tensor,
+    t: Tensor,
+    image_size: int | tuple[int, int],
+    *,
+    eps: float = 1e-6,
+) -> BoxRender:
+    """Render the box ``[-a, a]^3`` by casting one ray per pixel (the slab method).
+
+    The same surface as :func:`rasterize` gives for a triangulated box (e.g. ``cube_mesh``,
+    whose triangles tile the box's faces): the nearest point at camera depth ``z >= eps``
+    on the ray through the pixel centre ``p = (u + 0.5, v + 0.5, 1)``, without back-face
+    culling (a camera inside the box sees its inner side). With ``d = (K R)^{-1} p`` (whose
+    camera z is 1, so the ray parameter is the depth) and the camera centre ``o = -R^{-1} t``,
+    the ray ``o + z d`` is inside the box for ``z`` in ``[z_in, z_out]``,
+    ``z_in = max_i min(s_i^-, s_i^+)`` and ``z_out = min_i max(s_i^-, s_i^+)`` with
+    ``s_i^{+-} = (+-a - o_i) / d_i``; it hits at ``z_in`` if ``z_in >= eps``, else at ``z_out``
+    if ``z_out >= eps``. A few elementwise operations per pixel in place of the per-triangle
+    work of :func:`rasterize`: the training step renders the cube with it. No gradient.
+
+    Args:
+        half_extent: ``a > 0``, half the box's side.
+        K: (B, 3, 3) pixel intrinsics, last row (0, 0, 1).
+        R: (B, 3, 3) rotations box -> camera.
+        t: (B, 3) translations box -> camera.
+        image_size: H = W, or (H, W).
+        eps: smallest visible depth.
+
+    Returns:
+        BoxRender with points (B, H, W, 3), mask (B, H, W), depth (B, H, W), in K's dtype.
+
+    Example:
+        >>> K = torch.tensor([[[8.0, 0.0, 4.0], [0.0, 8.0, 4.0], [0.0, 0.0, 1.0]]])
+        >>> t = torch.tensor([[0.0, 0.0, 2.0]])
+        >>> box = render_box(0.5 / 3**0.5, K, torch.eye(3)[None], t, 8)
+        >>> bool(box.mask[0, 4, 4]), round(float(box.depth[0, 4, 4]), 4)
+        (True, 1.7113)
+    """
+    if K.ndim != 3 or K.shape[1:] != (3, 3) or R.shape != K.shape or t.shape != K.shape[:2]:
+        raise ValueError(
+            f"K and R must be (B, 3, 3) and t (B, 3), got {tuple(K.shape)}, {tuple(R.shape)}, "
+            f"{tuple(t.shape)}"
+        )
+    if not half_extent > 0 or not eps > 0:
+        raise ValueError(f"half_extent and eps must be positive, got {half_extent}, {eps}")
+    height, width = _image_hw(image_size)
+    batch = K.shape[0]
+    with torch.no_grad():
+        u = torch.arange(width, dtype=K.dtype, device=K.device) + 0.5
+        v = torch.arange(height, dtype=K.dtype, device=K.device) + 0.5
+        pixels = torch.stack(
+            [
+                u.expand(height, width),
+                v[:, None].expand(height, width),
+                torch.ones_like(u).expand(height, width),
+            ]
+        ).reshape(3, height * width)  # (3, HW) homogeneous pixel centres
+        # Directions in the box frame, one column per pixel: R^T K^{-1} p.
+        rays = torch.linalg.solve(K @ R, pixels.expand(batch, 3, -1))  # (B, 3, HW)
+        origin = -torch.linalg.solve(R, t[..., None])  # (B, 3, 1); R need not be orthonormal
+        inverse = 1.0 / rays  # +-inf on an axis-parallel ray
+        lower = (-half_extent - origin) * inverse
+        upper = (half_extent - origin) * inverse
+        # 0 * inf is NaN on an axis-parallel ray starting on a face plane: such a slab holds
+        # the whole ray (the face itself counts as inside, as for the rasterizer's edges).
+        near = torch.minimum(lower, upper).nan_to_num(nan=-torch.inf).amax(1)  # (B, HW)
+        far = torch.maximum(lower, upper).nan_to_num(nan=torch.inf).amin(1)
+        depth = torch.where(near >= eps, near, far)
+        mask = (far >= near) & (depth >= eps) & torch.isfinite(depth)
+        depth = torch.where(mask, depth, 0.0)
+        points = torch.where(mask[:, None], origin + depth[:, None] * rays, 0.0)  # (B, 3, HW)
+    return BoxRender(
+        points.transpose(1, 2).reshape(batch, height, width, 3),
+        mask.reshape(batch, height, width),
+        depth.reshape(batch, height, width),
+    )

@@ -6,6 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from lightning_canon.geometry.vectors import normalize
 from lightning_canon.models.neck import conv_gn_relu
 
 
@@ -41,7 +42,7 @@ class CorrespondenceHead(nn.Module):
         Returns:
             (B, M, h, w) cosines in [-1, 1].
         """
-        pix = F.normalize(self.pixel_proj(pixel_feats), dim=1)  # (B, D', h, w)
+        pix = normalize(self.pixel_proj(pixel_feats), dim=1)  # (B, D', h, w)
         ver = F.normalize(self.vertex_proj(vertex_feats), dim=-1)  # (B, M, D')
         return torch.einsum("bmd,bdhw->bmhw", ver, pix)
 

@@ -29,6 +29,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from lightning_canon.geometry.rotations import geodesic_deg
+from lightning_canon.geometry.vectors import normalize
 from lightning_canon.geometry.wahba import ransac_wahba, weighted_wahba
 
 __all__ = [
@@ -129,7 +130,7 @@ def correspondence_statistics(
     # (3, M) @ (..., M, h*w): a product over the vertex axis in place, without the permuted
     # copy of p that an einsum to the pixel-major layout makes.
     v_match = torch.matmul(directions.T, p.flatten(-2)).unflatten(-1, (h, w))  # (..., 3, h, w)
-    return F.normalize(v_match, dim=-3).movedim(-3, -1), entropy
+    return normalize(v_match, dim=-3).movedim(-3, -1), entropy
 
 
 def aligned_cameras(R_cam_seq: Tensor, R_cube_seq: Tensor) -> Tensor:

@@ -52,6 +52,7 @@ from lightning_canon.config_files import (
     config_stack,
     without_base_line,
 )
+from lightning_canon.host_memory import retain_freed_memory
 from lightning_canon.training.module import CanonModule
 from lightning_canon.training.run_folder import claim_run_folder
 
@@ -246,6 +247,7 @@ def run(args: Sequence[str] | None = None) -> int:
         WeightsError,
         OmegaConfBaseException,
     )
+    retain_freed_memory()  # CPU steps: reuse freed tensors' memory (lightning_canon.host_memory)
     try:
         main(args)
     except SystemExit as exit_:

@@ -33,7 +33,7 @@ from lightning_canon.geometry.pnp import (
     grid_pixel_centers,
     solve_pnp_batch,
 )
-from lightning_canon.geometry.rasterize import rasterize
+from lightning_canon.geometry.rasterize import rasterize, render_box
 from lightning_canon.geometry.rotations import project_to_so3
 from lightning_canon.losses import (
     correspondence_loss,
@@ -196,6 +196,7 @@ class CanonModule(LightningModule):
         self.aligner = aligner if aligner is not None else SequenceAligner()
         self.register_buffer("vertices", canonical.vertices.float())
         self.register_buffer("faces", canonical.faces.long())
+        self._cube_half_extent = float(canonical.vertices.abs().max())
         self.register_buffer("tau", torch.tensor(float(tau)))
         self.readout = readout
         # Last step's targets for image logging (references only; no copies, no syncs).
@@ -228,7 +229,16 @@ class CanonModule(LightningModule):
 
     # ------------------------------------------------------------------ training
     def _render(self, K_feat: Tensor, R: Tensor, t: Tensor, size: tuple[int, int]):
-        return rasterize(self.vertices, self.faces, K_feat.float(), R.float(), t.float(), size)
+        """The canonical mesh's surface point and coverage per feature pixel.
+
+        The cube's triangles tile the faces of a box, so it is rendered by one ray-box
+        intersection per pixel (the same surface, a fraction of the cost); other meshes by
+        the triangle rasterizer.
+        """
+        K_feat, R, t = K_feat.float(), R.float(), t.float()
+        if self.hparams.mesh == "cube":
+            return render_box(self._cube_half_extent, K_feat, R, t, size)
+        return rasterize(self.vertices, self.faces, K_feat, R, t, size)
 
     @torch.no_grad()
     def _align_groups(
