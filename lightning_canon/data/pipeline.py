@@ -67,6 +67,7 @@ __all__ = [
     "GroupStream",
     "SkipCounter",
     "collate_examples",
+    "pack_tensors",
     "expand_shards",
     "partition_shards",
     "pass_shards",
@@ -258,6 +259,28 @@ def collate_examples(examples: Sequence[Example]) -> Example:
         else:
             batch[key] = list(values)
     return batch
+
+
+def pack_tensors(batch: Example) -> Example:
+    """The batch with its tensors as views of one shared-memory block (values unchanged).
+
+    A DataLoader worker hands every tensor of a batch to the main process through a
+    shared-memory segment and a file descriptor of its own, each costing the main process a
+    socket round trip to the worker; as views of one block the batch travels as one. Offsets
+    are 64-byte aligned, so every dtype can view its slice.
+    """
+    tensors = {key: value for key, value in batch.items() if isinstance(value, torch.Tensor)}
+    offsets, total = {}, 0
+    for key, value in tensors.items():
+        offsets[key] = total
+        total += -(-value.numel() * value.element_size() // 64) * 64
+    block = torch.empty(total, dtype=torch.uint8).share_memory_()
+    packed = dict(batch)
+    for key, value in tensors.items():
+        size = value.numel() * value.element_size()
+        view = block[offsets[key] : offsets[key] + size].view(value.dtype).view(value.shape)
+        packed[key] = view.copy_(value)
+    return packed
 
 
 def subset_views(sample: dict[str, Any], views: Sequence[int]) -> dict[str, Any]:
@@ -470,7 +493,10 @@ class GroupStream(IterableDataset):
 
     def _finish(self, examples: list[Example], rng: np.random.Generator) -> Example:
         batch = collate_examples(examples)
-        return self.batch_transform(batch, rng) if self.batch_transform is not None else batch
+        if self.batch_transform is not None:
+            batch = self.batch_transform(batch, rng)
+        # In a loader worker: one shared-memory block per batch for the trip to the trainer.
+        return batch if torch.utils.data.get_worker_info() is None else pack_tensors(batch)
 
     def _reader_setup(self) -> tuple[int, int, int, int]:
         if torch.utils.data.get_worker_info() is not None:

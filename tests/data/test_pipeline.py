@@ -20,6 +20,7 @@ from lightning_canon.data.pipeline import (
     SkipCounter,
     collate_examples,
     expand_shards,
+    pack_tensors,
     partition_shards,
 )
 
@@ -267,6 +268,53 @@ def test_collate_examples():
     assert batch["n"].dtype == torch.int64
     with pytest.raises(ValueError, match="'a'"):
         collate_examples([{"a": torch.zeros(2)}, {"a": torch.zeros(3)}])
+
+
+def _mixed_transform(group, rng):
+    return {
+        "key": group.key,
+        "rgb": torch.from_numpy(group.rgb).float(),
+        "mask": torch.from_numpy(group.mask) > 0,
+        "index": torch.tensor([len(group.key), 7]),
+        "empty": torch.zeros(0, 3),
+    }
+
+
+def test_pack_tensors_keeps_values_in_one_shared_block():
+    batch = {
+        "a": torch.rand(3, 5),
+        "b": torch.rand(2, 7) > 0.5,
+        "i": torch.arange(5),
+        "h": torch.rand(3).half(),
+        "e": torch.zeros(0, 3),
+        "t": torch.rand(4, 6).T,  # not contiguous
+        "s": ["x", "y"],
+    }
+    packed = pack_tensors(batch)
+    assert packed["s"] == ["x", "y"]
+    storages = set()
+    for key, value in batch.items():
+        if isinstance(value, torch.Tensor):
+            got = packed[key]
+            assert got.dtype == value.dtype and torch.equal(got, value), key
+            assert got.is_shared()
+            storages.add(got.untyped_storage().data_ptr())
+    assert len(storages) == 1
+
+
+def test_worker_batches_arrive_packed_and_equal(tmp_path):
+    paths = write_shards(tmp_path, shards=1, groups_per_shard=4, V=2, size=16, P=10)
+    stream = GroupStream(paths, _mixed_transform, batch_size=2)
+    in_process = list(stream)
+    from_worker = list(torch.utils.data.DataLoader(stream, batch_size=None, num_workers=1))
+    assert len(from_worker) == len(in_process) == 2
+    for mine, theirs in zip(in_process, from_worker, strict=True):
+        assert mine["key"] == theirs["key"]
+        for key in ("rgb", "mask", "index", "empty"):
+            assert theirs[key].dtype == mine[key].dtype and torch.equal(theirs[key], mine[key])
+        ptrs = {theirs[k].untyped_storage().data_ptr() for k in ("rgb", "mask", "index")}
+        assert len(ptrs) == 1  # one block per batch
+        assert mine["rgb"].untyped_storage().data_ptr() != mine["mask"].untyped_storage().data_ptr()
 
 
 def test_meta_json_is_valid_in_toy_shards(tmp_path):
