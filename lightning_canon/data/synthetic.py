@@ -12,9 +12,14 @@ stored sequence frame therefore differs between sequences by axis permutations a
 real SfM+PCA frames do. The truth (object-to-camera rotations, ``R_seq_obj``, the symmetry class)
 goes to ``gt.json`` only.
 
-Splits: ``train``; ``val`` (held-out *instances* of the training categories); ``heldout``
-(every sequence of the held-out *categories*). ``manifest.json`` is written last; a folder
-without it is not a complete dataset.
+The categories come from a world (:data:`lightning_canon.data.procedural.WORLDS`: ``demo``, the
+default, or ``transfer``), or are named one by one. Splits: ``train``; ``val`` (held-out
+*instances* of the training categories); ``heldout`` (every sequence of the held-out
+*categories*). Shards are ``{split}-{index:06d}.tar``, categories mixed in sequence order; with
+``shard_by_category`` the ``train`` and ``val`` splits are written one category per shard,
+``{split}-{category}-{index:06d}.tar`` (so that a run can train on some of the categories by
+choosing files, :func:`category_of_shard`), while ``heldout`` stays mixed. ``manifest.json`` is
+written last; a folder without it is not a complete dataset.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import json
 import math
 import multiprocessing
 import os
+import re
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -33,20 +39,43 @@ import numpy as np
 import torch
 
 from lightning_canon.data import schema
-from lightning_canon.data.procedural import CATEGORIES, SYMMETRY, ProceduralMesh, make_instance
+from lightning_canon.data.procedural import (
+    CATEGORIES,
+    SYMMETRY,
+    WORLDS,
+    ProceduralMesh,
+    World,
+    make_instance,
+)
 from lightning_canon.data.shards import MAX_IMAGE_SIDE, ShardWriter, out_folder_problem
 
 __all__ = [
+    "CATEGORY_SPLITS",
     "SPLITS",
     "SequencePlan",
+    "category_of_shard",
     "check_arguments",
     "generate_dataset",
     "generate_sequence",
     "plan_sequences",
+    "resolve_categories",
 ]
 
 SPLITS: tuple[str, ...] = ("train", "val", "heldout")
+#: The splits written one category per shard under ``shard_by_category``.
+CATEGORY_SPLITS: tuple[str, ...] = ("train", "val")
 MANIFEST = "manifest.json"
+_CATEGORY_SHARD = re.compile(r"^(?P<split>[a-z]+)-(?P<category>[a-z][a-z0-9_]*)-\d{6}\.tar$")
+
+
+def category_of_shard(name: str) -> str | None:
+    """The category of a shard written one category per shard, from its file name.
+
+    ``"train-office_chair-000003.tar"`` -> ``"office_chair"``; a mixed shard
+    (``"train-000003.tar"``) or any other name -> None.
+    """
+    match = _CATEGORY_SHARD.match(os.path.basename(name))
+    return match.group("category") if match else None
 
 
 @dataclass(frozen=True)
@@ -438,27 +467,54 @@ def _init_worker() -> None:
     torch.set_num_threads(1)
 
 
+def _world(name: str) -> World:
+    if name not in WORLDS:
+        raise ValueError(f"unknown world {name!r}; known: {', '.join(WORLDS)}")
+    return WORLDS[name]
+
+
+def resolve_categories(
+    world: str = "demo",
+    categories: Sequence[str] | None = None,
+    heldout_categories: Sequence[str] | None = None,
+) -> tuple[list[str], list[str]]:
+    """The generated categories (in round-robin order) and the held-out ones among them.
+
+    ``categories`` and ``heldout_categories`` default to the world's; held-out names not among
+    the generated categories are ignored (so ``categories=["mug"]`` has no held-out split).
+
+    Raises:
+        ValueError: an unknown world or category, or no category.
+    """
+    chosen = _world(world)
+    names = list(chosen.categories if categories is None else categories)
+    held = list(chosen.heldout if heldout_categories is None else heldout_categories)
+    unknown = [c for c in [*names, *held] if c not in SYMMETRY]
+    if unknown:
+        raise ValueError(f"unknown categories {unknown}; known: {', '.join(CATEGORIES)}")
+    if not names:
+        raise ValueError("need at least one category")
+    return names, [c for c in dict.fromkeys(held) if c in names]
+
+
 def check_arguments(
     out_dir: str | os.PathLike,
     sequences: int,
     frames_per_sequence: int,
     image_size: int,
     categories: Sequence[str] | None = None,
-    heldout_categories: Sequence[str] = (),
+    heldout_categories: Sequence[str] | None = None,
     val_fraction: float = 0.1,
     workers: int = 1,
     shard_size: int = 64,
+    world: str = "demo",
+    shard_by_category: bool = False,
 ) -> None:
     """Raise ``ValueError`` naming the first bad argument of :func:`generate_dataset`.
 
     Nothing is written: a run with a bad argument leaves an existing dataset as it was.
     """
-    names = list(CATEGORIES if categories is None else categories)
-    unknown = [c for c in [*names, *heldout_categories] if c not in SYMMETRY]
-    if unknown:
-        raise ValueError(f"unknown categories {unknown}; known: {', '.join(CATEGORIES)}")
-    if not names:
-        raise ValueError("need at least one category")
+    resolve_categories(world, categories, heldout_categories)
     for flag, value, least in (
         ("--sequences", sequences, 1),
         ("--frames-per-sequence", frames_per_sequence, 1),
@@ -487,13 +543,15 @@ def generate_dataset(
     image_size: int,
     seed: int,
     categories: Sequence[str] | None = None,
-    heldout_categories: Sequence[str] = ("truck", "sofa"),
+    heldout_categories: Sequence[str] | None = None,
     val_fraction: float = 0.1,
     workers: int = 1,
     shard_size: int = 64,
+    world: str = "demo",
+    shard_by_category: bool = False,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Write ``out_dir/{split}-{index:06d}.tar`` for train/val/heldout and ``manifest.json``.
+    """Write the shards of the train/val/heldout splits and ``manifest.json`` into ``out_dir``.
 
     The output depends only on the arguments other than ``workers``/``progress``: every sequence
     draws from its own generator seeded by ``(seed, index)`` and shards are written in index
@@ -506,17 +564,23 @@ def generate_dataset(
         frames_per_sequence: F, the views per sequence.
         image_size: S, the side of the square frames.
         seed: dataset seed.
-        categories: categories to generate, round-robin over sequences (default: all ten of
-            :data:`lightning_canon.data.procedural.CATEGORIES`).
-        heldout_categories: categories whose sequences form the ``heldout`` split; names not in
-            ``categories`` are ignored.
+        categories: categories to generate, round-robin over sequences (default: the world's).
+        heldout_categories: categories whose sequences form the ``heldout`` split (default: the
+            world's); names not in ``categories`` are ignored.
         val_fraction: fraction of the training categories' sequences held out as ``val``.
         workers: processes rendering in parallel (1: in this process).
         shard_size: samples per shard.
+        world: ``demo`` (the ten categories of the CPU demo, truck and sofa held out) or
+            ``transfer`` (22 training and 5 held-out categories),
+            :data:`lightning_canon.data.procedural.WORLDS`.
+        shard_by_category: write ``train`` and ``val`` one category per shard,
+            ``{split}-{category}-{index:06d}.tar`` (module docstring); ``heldout`` stays mixed.
         progress: show a tqdm bar.
 
     Returns:
-        The manifest (also written to ``out_dir/manifest.json``).
+        The manifest (also written to ``out_dir/manifest.json``); with ``shard_by_category``
+        each of its ``train`` and ``val`` splits also lists ``category_shards`` (category ->
+        shard names).
     """
     from tqdm.auto import tqdm
 
@@ -530,15 +594,34 @@ def generate_dataset(
         val_fraction,
         workers,
         shard_size,
+        world,
+        shard_by_category,
     )
-    categories = list(CATEGORIES if categories is None else categories)
-    heldout = [c for c in dict.fromkeys(heldout_categories) if c in categories]
+    categories, heldout = resolve_categories(world, categories, heldout_categories)
+    if heldout_categories is None:
+        heldout_categories = list(_world(world).heldout)
     plans = plan_sequences(sequences, categories, heldout, val_fraction)
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / MANIFEST).unlink(missing_ok=True)  # incomplete until the new manifest lands
-    writers = {split: ShardWriter(out, split, shard_size) for split in SPLITS}
+    if shard_by_category:
+        writers = {
+            (split, c): ShardWriter(out, f"{split}-{c}", shard_size)
+            for split in CATEGORY_SPLITS
+            for c in dict.fromkeys(categories)
+            if c not in heldout
+        }
+        writers["heldout", None] = ShardWriter(out, "heldout", shard_size)
+    else:
+        writers = {(split, None): ShardWriter(out, split, shard_size) for split in SPLITS}
+    # Shards of the other layout, from an earlier run in this folder, would be read by a glob.
+    _remove_other_layout(out, {w.prefix for w in writers.values()})
+
+    def writer_of(plan: SequencePlan) -> ShardWriter:
+        sharded = shard_by_category and plan.split in CATEGORY_SPLITS
+        return writers[plan.split, plan.category if sharded else None]
+
     counts = {split: Counter() for split in SPLITS}
     jobs = [(p, frames_per_sequence, image_size, seed) for p in plans]
     bar = tqdm(total=len(jobs), desc="synthetic sequences", disable=not progress, unit="seq")
@@ -556,7 +639,7 @@ def generate_dataset(
             pool = context.Pool(workers, initializer=_init_worker)
             results = pool.imap(_encode, jobs, chunksize=max(1, min(8, len(jobs) // (4 * workers))))
         for plan, sample in results:
-            writers[plan.split].write(sample)
+            writer_of(plan).write(sample)
             counts[plan.split][plan.category] += 1
             bar.update()
         if pool is not None:
@@ -571,7 +654,11 @@ def generate_dataset(
     finally:
         bar.close()
         torch.set_num_threads(threads)
-    shards = {split: w.close() for split, w in writers.items()}  # each drops its stale shards
+    written = {key: w.close() for key, w in writers.items()}  # each drops its stale shards
+    shards = {
+        split: sorted(n for (s, _), names in written.items() if s == split for n in names)
+        for split in SPLITS
+    }
 
     manifest = {
         "schema_version": schema.SCHEMA_VERSION,
@@ -587,7 +674,10 @@ def generate_dataset(
             "val_fraction": val_fraction,
             "workers": workers,
             "shard_size": shard_size,
+            "world": world,
+            "shard_by_category": shard_by_category,
         },
+        "world": world,
         "categories": categories,
         "heldout_categories": heldout,
         "symmetry": {c: SYMMETRY[c] for c in categories},
@@ -597,6 +687,17 @@ def generate_dataset(
                 "shards": shards[split],
                 "sequences": sum(counts[split].values()),
                 "categories": dict(sorted(counts[split].items())),
+                **(
+                    {
+                        "category_shards": {
+                            c: names
+                            for (s, c), names in written.items()
+                            if s == split and c is not None and names
+                        }
+                    }
+                    if shard_by_category and split in CATEGORY_SPLITS
+                    else {}
+                ),
             }
             for split in SPLITS
         },
@@ -606,3 +707,16 @@ def generate_dataset(
     tmp.write_text(json.dumps(manifest, indent=2) + "\n")
     os.replace(tmp, out / MANIFEST)
     return manifest
+
+
+def _remove_other_layout(out: Path, prefixes: set[str]) -> None:
+    """Delete this generator's shards in ``out`` whose name prefix none of ``prefixes`` is: a
+    folder switched between the mixed and the per-category layout keeps no stale shards."""
+    pattern = re.compile(
+        r"^(?P<prefix>(?:" + "|".join(SPLITS) + r")(?:-[a-z][a-z0-9_]*)?)"
+        r"-\d{6}\.tar(?:\.partial)?$"
+    )
+    for path in out.iterdir():
+        match = pattern.match(path.name)
+        if match and match.group("prefix") not in prefixes and path.is_file():
+            path.unlink()

@@ -21,15 +21,18 @@ How its rows were derived:
   car, cellphone, chair, sofa, cup, hair_dryer, keyboard, laptop, microwave, motorbike, mouse,
   remote_control, suitcase, toaster, toilet, tvmonitor), REAL275 (bottle, bowl, camera, can,
   laptop, mug), Objectron (bike, book, bottle, camera, cereal_box, chair, cup, laptop, shoe),
-  the synthetic world (car, truck, chair, sofa, mug, airplane, teapot: 1; bottle: 0; bench: 2;
-  table: 4) and the aliases the paper's tables use (couch, motorcycle, tv, phone, hairdryer,
-  remote). ImageNet3D is covered through its ObjectNet3D categories and the paper's samples
-  only. Omni6DPose's categories are not listed: its adapter takes each object's own symmetry
-  label from the dataset's object metadata (and the REAL275 adapter applies NOCS's per-object
-  rule, which makes a mug with a hidden handle class 0).
+  the synthetic world's categories (:data:`lightning_canon.data.procedural.SYMMETRY`, which a
+  test holds against this table: e.g. car, van, chair, mug, airplane: 1; bottle, can, lamp,
+  vase: 0; bench, coffee_table, pail: 2; table, drone, stool: 4) and the aliases the paper's
+  tables use (couch, motorcycle, tv, phone, hairdryer, remote). ImageNet3D is covered through
+  its ObjectNet3D categories and the paper's samples only. Omni6DPose's categories are not
+  listed: its adapter takes each object's own symmetry label from the dataset's object
+  metadata (and the REAL275 adapter applies NOCS's per-object rule, which makes a mug with a
+  hidden handle class 0).
 - Judgement calls: diningtable is 2 (mostly rectangular) while the synthetic ``table`` is
-  square (4); cup is 0 (handle-less in Objectron; the prompt treats cylinders as continuous)
-  while mug is 1 (handle); suitcase is 2 (front and back alike).
+  square (4); bucket is 0 (handle-less) while the synthetic ``pail`` carries a bail handle
+  (2); cup is 0 (handle-less in Objectron; the prompt treats cylinders as continuous) while
+  mug is 1 (handle); suitcase is 2 (front and back alike).
 
 Names are normalised before lookup: lower case, spaces and hyphens become underscores.
 """

@@ -153,7 +153,7 @@ def test_categories_honoured_and_cli(tmp_path):
 
 
 def test_plan_spreads_val_over_categories():
-    plans = plan_sequences(400, procedural.CATEGORIES, ("truck", "sofa"), 0.1)
+    plans = plan_sequences(400, procedural.WORLDS["demo"].categories, ("truck", "sofa"), 0.1)
     val = [p.category for p in plans if p.split == "val"]
     assert len(val) == 32 and len(set(val)) == 8
     assert all(p.split == "heldout" for p in plans if p.category in ("truck", "sofa"))
