@@ -59,6 +59,7 @@ __all__ = [
     "PhotometricBatchTransform",
     "SequenceGroupDataModule",
     "TrainTransform",
+    "category_shards",
 ]
 
 
@@ -205,6 +206,11 @@ class SequenceGroupDataModule(L.LightningDataModule):
         seed: seed of the data streams and augmentation.
         synthetic: keyword arguments of ``data_prep.synthetic.generate_dataset``; when set and
             ``train_shards`` matches nothing, ``prepare_data`` generates the synthetic dataset.
+        train_categories: train on these categories only: of ``train_shards``, ``val_shards``
+            and ``mapping_shards`` keep the shards of these categories (:func:`category_shards`;
+            the shards must be written one category per shard, ``data_prep.synthetic
+            --shard-by-category``); ``heldout_shards`` and ``frames_shards`` are kept whole.
+            None: every category.
 
     The arguments are saved (``save_hyperparameters``) as plain data (paths as strings), so
     every checkpoint holds them as ``datamodule_hyper_parameters`` and still loads with
@@ -234,6 +240,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
         max_frames_groups: int | None = None,
         seed: int = 0,
         synthetic: dict[str, Any] | None = None,
+        train_categories: list[str] | None = None,
     ) -> None:
         super().__init__()
         for name, value in [
@@ -247,6 +254,8 @@ class SequenceGroupDataModule(L.LightningDataModule):
                 raise ValueError(f"{name} must be >= 1, got {value}")
         if num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {num_workers}")
+        if train_categories is not None and not train_categories:
+            raise ValueError("train_categories must name at least one category (or be None)")
         if train_sampling not in TRAIN_SAMPLING:
             raise ValueError(
                 f"train_sampling must be one of {sorted(TRAIN_SAMPLING)}, got {train_sampling!r}"
@@ -276,6 +285,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
         self.max_frames_groups = max_frames_groups
         self.seed = seed
         self.synthetic = synthetic
+        self.train_categories = None if train_categories is None else list(train_categories)
         # Shared with the workers; must exist before any DataLoader starts its workers.
         self._global_step = SharedStep(0)
         self._skip_counter = SkipCounter()
@@ -356,6 +366,11 @@ class SequenceGroupDataModule(L.LightningDataModule):
                     self._shards[name] = expand_shards(patterns[name])
                 except FileNotFoundError as exn:
                     raise FileNotFoundError(f"{name}_shards: {exn}") from exn
+                if self.train_categories is not None and name in _CATEGORY_SETS:
+                    # A small val split may miss a category; training and mapping may not.
+                    self._shards[name] = category_shards(
+                        self._shards[name], self.train_categories, f"{name}_shards", name != "val"
+                    )
                 if name in ("val", "mapping", "heldout"):
                     _check_labelled(name, self._shards[name][0])
 
@@ -415,7 +430,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
 
     def eval_dataloader(
         self,
-        shards: str,
+        shards: str | list[str],
         with_ground_truth: bool = True,
         views: str | int = "all",
         max_groups: int | None = None,
@@ -423,7 +438,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
         """One deterministic pass over ``shards`` (a pattern as ``train_shards``), no augmentation.
 
         Args:
-            shards: brace pattern, glob or comma list.
+            shards: brace pattern, glob or comma list, or a list of shard paths.
             with_ground_truth: add ``R_cam_obj`` and ``symmetry`` (from ``gt.json``).
             views: ``"all"`` stored views per group, or ``k`` stratified (middle-of-stratum) views.
             max_groups: read at most this many groups; None: ``max_eval_groups``.
@@ -448,12 +463,15 @@ class SequenceGroupDataModule(L.LightningDataModule):
         )
         return self._loader(stream, persistent=False)
 
-    def _val_sets(self) -> dict[str, str | None]:
-        return {
+    def _val_sets(self) -> dict[str, str | list[str] | None]:
+        sets = {
             "mapping": self.mapping_shards,
             "val": self.val_shards,
             "frames": self.frames_shards,
         }
+        if self.train_categories is not None:  # the shard lists that setup restricted
+            sets.update({n: self._resolved(n) for n in _CATEGORY_SETS if sets.get(n) is not None})
+        return sets
 
     @property
     def val_loader_names(self) -> list[str]:
@@ -490,6 +508,44 @@ class SequenceGroupDataModule(L.LightningDataModule):
             persistent_workers=persistent and self.num_workers > 0,
             pin_memory=torch.cuda.is_available(),
         )
+
+
+# The shard sets that ``train_categories`` restricts: those of the training categories.
+_CATEGORY_SETS = ("train", "val", "mapping")
+
+
+def category_shards(
+    shards: list[str], categories: list[str], what: str = "shards", every: bool = True
+) -> list[str]:
+    """The shards of ``categories`` among ``shards`` written one category per shard.
+
+    A shard's category is read from its name, ``{split}-{category}-{index:06d}.tar``
+    (:func:`lightning_canon.data.synthetic.category_of_shard`).
+
+    Args:
+        shards: expanded shard paths.
+        categories: the categories to keep.
+        what: how errors name the set (e.g. ``"train_shards"``).
+        every: every category must have a shard; False: at least one must.
+
+    Raises:
+        ValueError: a shard that holds several categories (its name names none), or no shard
+            of a category named (``every``) or of any (not ``every``).
+    """
+    from lightning_canon.data.synthetic import category_of_shard
+
+    named = {shard: category_of_shard(shard) for shard in shards}
+    mixed = [shard for shard, category in named.items() if category is None]
+    if mixed:
+        raise ValueError(
+            f"train_categories needs {what} written one category per shard "
+            f"(data_prep.synthetic --shard-by-category); {mixed[0]} holds several"
+        )
+    missing = [c for c in categories if c not in set(named.values())]
+    if missing and (every or len(missing) == len(categories)):
+        raise ValueError(f"train_categories: {what} hold no shard of {', '.join(missing)}")
+    wanted = set(categories)
+    return [shard for shard, category in named.items() if category in wanted]
 
 
 def _check_labelled(name: str, shard: str) -> None:
