@@ -16,6 +16,13 @@ Rows (docs/study.md):
   the base (``mesh_n6`` on ``configs/study.yaml``) is not trained again: it reuses ``full``
   (at the same seed).
 
+The same machinery runs the data-scale study (``--base configs/study_transfer.yaml --grid
+configs/scale/``): its rows differ in ``data.train_categories``, the first 2, 5, 10, 20
+training categories of the transfer world and single categories (the per-category control,
+Ours^cat); the held-out categories are the same for every row. A run's training categories
+(:func:`training_categories`) also restrict its ``val`` and mapping shards in the evaluation,
+as they do in training.
+
 Every row runs at every seed. A run is one (row, seed) pair with its own folder, ``RUN``:
 ``OUT/<row>`` when the sweep has one seed (``--seed S``, or the base's ``seed_everything``
 when neither flag is given), ``OUT/<row>/seed<S>`` when ``--seeds`` names several. Each run is
@@ -38,7 +45,11 @@ bars of Acc@30; with several seeds at the mean, with std error bars and the wors
 marked), ``summary.md``, ``study.json`` (one record per row x seed x split:
 :data:`STUDY_RECORD_KEYS`), ``sweep.json`` (settings and timings), and per run
 ``config.yaml``, ``train.log``, ``result.json``, ``train/`` (the Lightning run) and
-``eval/<split>/`` (the evaluation's own CSV/JSON/PNG files). ``--resume`` skips runs whose
+``eval/<split>/`` (the evaluation's own CSV/JSON/PNG files). When the runs differ in their
+number of training categories, also ``scale.csv`` and ``scale.png`` (:func:`scale_lines`:
+held-out-category accuracy against that number), and with runs trained on one category,
+``control.csv`` (:func:`control_lines`: each against the category-agnostic run on its
+category); ``summary.md`` then has a section for each. ``--resume`` skips runs whose
 ``result.json`` records a finished run of the same command; a failed run is reported,
 recorded and retried on resume, and the sweep goes on. Exit code: 0 when every run finished,
 1 when one failed, 2 on bad arguments.
@@ -67,21 +78,26 @@ from typing import Any, NamedTuple
 from lightning_canon.command_line import OneLineArgumentParser
 
 __all__ = [
+    "CONTROL_COLUMNS",
+    "SCALE_COLUMNS",
     "SEED_TABLE_COLUMNS",
     "STUDY_RECORD_KEYS",
     "TABLE_COLUMNS",
     "Row",
     "SeedStats",
     "aggregate",
+    "control_lines",
     "main",
     "parse_seeds",
     "plan_rows",
     "row_command",
     "run_dir",
     "run_sweep",
+    "scale_lines",
     "seed_table_lines",
     "study_records",
     "table_lines",
+    "training_categories",
 ]
 
 REPO = Path(__file__).resolve().parents[1]
@@ -497,9 +513,11 @@ def _evaluate(row_dir: Path, settings: SweepSettings, config: dict[str, Any]) ->
     from lightning_canon.eval.evaluation import evaluate
 
     data = (config.get("data") or {}).get("init_args") or {}
-    mapping = data.get("mapping_shards") or data.get("train_shards")
+    mapping_key = "mapping_shards" if data.get("mapping_shards") else "train_shards"
+    mapping = data.get(mapping_key)
     if not mapping:
         raise SweepError("the run's config names no data.mapping_shards or data.train_shards")
+    mapping = _category_restricted(data, mapping_key, mapping)
     ckpt_path = _train_dir(row_dir) / "checkpoints" / "last.ckpt"
     checkpoint = load_checkpoint(ckpt_path)
     splits: dict[str, Any] = {}
@@ -507,6 +525,7 @@ def _evaluate(row_dir: Path, settings: SweepSettings, config: dict[str, Any]) ->
         shards = data.get(SPLIT_SHARDS[split])
         if not shards:
             raise SweepError(f"the run's config names no data.{SPLIT_SHARDS[split]}")
+        shards = _category_restricted(data, SPLIT_SHARDS[split], shards)
         report = evaluate(
             checkpoint,
             shards,
@@ -519,6 +538,48 @@ def _evaluate(row_dir: Path, settings: SweepSettings, config: dict[str, Any]) ->
         )
         splits[split] = _split_metrics(report)
     return splits
+
+
+def _category_restricted(data: dict[str, Any], key: str, shards: str) -> str:
+    """``data.<key>`` as the run's datamodule reads it: with ``train_categories``, the training
+    and validation sets keep only those categories' shards (as a comma list); the held-out
+    categories' set is kept whole."""
+    categories = data.get("train_categories")
+    if not categories or key == SPLIT_SHARDS["heldout"]:
+        return shards
+    from lightning_canon.data.datamodule import category_shards
+    from lightning_canon.data.pipeline import expand_shards
+
+    return ",".join(category_shards(expand_shards(shards), list(categories), f"data.{key}"))
+
+
+def training_categories(config: dict[str, Any]) -> list[str] | None:
+    """The categories a run trained on: its ``data.train_categories``, else the categories of
+    the ``train`` split in the manifests of its training shards' folders (in the manifests'
+    order); None when neither says.
+
+    Args:
+        config: the run's resolved config (``config.yaml``).
+    """
+    data = (config.get("data") or {}).get("init_args") or {}
+    if data.get("train_categories"):
+        return list(data["train_categories"])
+    from lightning_canon.data.pipeline import expand_shards
+
+    try:
+        shards = expand_shards(data.get("train_shards") or "", check_manifest=False)
+    except (FileNotFoundError, ValueError):
+        return None
+    found: list[str] = []
+    for folder in dict.fromkeys(os.path.dirname(shard) for shard in shards):
+        try:
+            manifest = json.loads((Path(folder) / "manifest.json").read_text())
+            trained = manifest["splits"]["train"]["categories"]
+            order = manifest.get("categories") or sorted(trained)
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+        found += [c for c in order if c in trained and c not in found]
+    return found or None
 
 
 def _result_path(row_dir: Path) -> Path:
@@ -588,6 +649,7 @@ def _run_row(row: Row, seed: int | None, settings: SweepSettings, cmd: list[str]
         result["eval_wall_s"] = time.perf_counter() - start
     result["steps"] = result["splits"]["val"]["global_step"]
     result["frame_agree30"] = _last_logged(row_dir)
+    result["train_categories"] = training_categories(yaml.safe_load(saved.read_text()))
     result["status"] = "ok"
     return result
 
@@ -1132,11 +1194,230 @@ def _summary_md(
     return "\n".join(head + _runs_md(results, several) + tail)
 
 
+# ------------------------------------------------------------- data scale and per category
+def _seed_of(result: dict[str, Any], default_seed: int | None) -> int | None:
+    seed = result.get("seed")
+    return default_seed if seed is None else seed
+
+
+def _metric(result: dict[str, Any], split: str, key: str, category: str | None = None) -> Any:
+    metrics = result.get("splits", {}).get(split) or {}
+    if category is not None:
+        metrics = (metrics.get("per_category") or {}).get(category) or {}
+    return metrics.get(key)
+
+
+def scale_lines(
+    results: Sequence[dict[str, Any]], default_seed: int | None = None
+) -> list[dict[str, Any]]:
+    """``scale.csv``: held-out-category accuracy against the number of training categories.
+
+    One line per finished run whose training categories are known (:func:`training_categories`),
+    by number of categories, then row and seed: ``n_categories``, the ``heldout`` split's
+    Acc@30 (all and asymmetric) and median, the ``val`` split's Acc@30 (held-out instances of
+    the run's own training categories), the frame agreement and the categories.
+
+    Args:
+        results: from :func:`run_sweep`.
+        default_seed: the seed of a run whose own is None.
+    """
+    lines = []
+    for result in results:
+        categories = result.get("train_categories")
+        if result["status"] != "ok" or not categories:
+            continue
+        lines.append(
+            {
+                "row": result["row"],
+                "seed": _seed_of(result, default_seed),
+                "n_categories": len(categories),
+                "heldout_acc30": _metric(result, "heldout", "acc30"),
+                "heldout_acc30_asymmetric": _metric(result, "heldout", "acc30_asymmetric"),
+                "heldout_median_deg": _metric(result, "heldout", "median_deg"),
+                "val_acc30": _metric(result, "val", "acc30"),
+                "frame_agree30": result.get("frame_agree30"),
+                "categories": " ".join(categories),
+            }
+        )
+    return sorted(lines, key=lambda line: line["n_categories"])  # stable: rows, seeds in order
+
+
+def control_lines(
+    results: Sequence[dict[str, Any]], default_seed: int | None = None
+) -> list[dict[str, Any]]:
+    """``control.csv``: each per-category model (a run trained on one category ``c``, Ours^cat)
+    against the category-agnostic model on that category.
+
+    The agnostic model is the finished run at the same seed trained on the most categories,
+    ``c`` among them (the first such row on a tie). Both are scored on the ``val`` images of
+    ``c`` (held-out instances, each with its own per-category mapping): Acc@30 and median;
+    ``difference`` = agnostic - per-category Acc@30. The per-category model's and the agnostic
+    model's held-out-category Acc@30 are given beside.
+
+    Args:
+        results: from :func:`run_sweep`.
+        default_seed: the seed of a run whose own is None.
+    """
+    finished = [r for r in results if r["status"] == "ok" and r.get("train_categories")]
+    lines = []
+    for single in (r for r in finished if len(r["train_categories"]) == 1):
+        category = single["train_categories"][0]
+        seed = _seed_of(single, default_seed)
+        wider = [
+            r
+            for r in finished
+            if _seed_of(r, default_seed) == seed
+            and category in r["train_categories"]
+            and len(r["train_categories"]) > 1
+        ]
+        agnostic = max(wider, key=lambda r: len(r["train_categories"]), default=None)
+        own = _metric(single, "val", "acc30", category)
+        other = None if agnostic is None else _metric(agnostic, "val", "acc30", category)
+        lines.append(
+            {
+                "category": category,
+                "seed": seed,
+                "single_row": single["row"],
+                "single_acc30": own,
+                "single_median_deg": _metric(single, "val", "median_deg", category),
+                "agnostic_row": None if agnostic is None else agnostic["row"],
+                "agnostic_n_categories": None
+                if agnostic is None
+                else len(agnostic["train_categories"]),
+                "agnostic_acc30": other,
+                "agnostic_median_deg": None
+                if agnostic is None
+                else _metric(agnostic, "val", "median_deg", category),
+                "difference": None if own is None or other is None else other - own,
+                "single_heldout_acc30": _metric(single, "heldout", "acc30"),
+                "agnostic_heldout_acc30": None
+                if agnostic is None
+                else _metric(agnostic, "heldout", "acc30"),
+            }
+        )
+    return lines
+
+
+def _plot_scale(path: Path, lines: Sequence[dict[str, Any]]) -> None:
+    """Held-out-category Acc@30 against the number of training categories, one dot per run and
+    the mean over seeds joined by a line."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(5.0, 3.6), dpi=110)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    for key, label, color in (
+        ("heldout_acc30", "held-out categories", "tab:orange"),
+        ("heldout_acc30_asymmetric", "held-out cat., asymmetric only", "tab:red"),
+        ("val_acc30", "held-out instances (val)", "tab:blue"),
+    ):
+        points = [(ln["n_categories"], ln[key]) for ln in lines if ln[key] is not None]
+        if not points:
+            continue
+        ax.plot(*zip(*points, strict=True), linestyle="none", marker="o", alpha=0.4, color=color)
+        ns = sorted({n for n, _ in points})
+        means = [statistics.fmean(v for m, v in points if m == n) for n in ns]
+        ax.plot(ns, means, marker="o", color=color, label=label)
+    ax.set_xscale("log")
+    ticks = sorted({ln["n_categories"] for ln in lines})
+    ax.set_xticks(ticks, [str(t) for t in ticks])
+    ax.set_ylim(0, 1)
+    ax.set_xlabel("training categories")
+    ax.set_ylabel("Acc@30 (symmetry-aware, mapped)")
+    ax.set_title("Data scale: one step budget, more categories", fontsize=10)
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+
+
+def _scale_md(scale: Sequence[dict[str, Any]], control: Sequence[dict[str, Any]]) -> list[str]:
+    """The summary's data-scale and per-category sections (empty when there is nothing)."""
+    out: list[str] = []
+    if len({ln["n_categories"] for ln in scale}) > 1:
+        out += [
+            "",
+            "## Data scale",
+            "",
+            "Held-out-category Acc@30 against the number of training categories (mean over "
+            "the seeds that finished; `val` is held-out instances of each run's own "
+            "categories).",
+            "",
+            "| row | training categories | runs | held-out cat. Acc@30 | held-out asym. | "
+            "val Acc@30 | frame agreement |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for row in dict.fromkeys(ln["row"] for ln in scale):
+            group = [ln for ln in scale if ln["row"] == row]
+
+            def mean(key: str, group: list[dict[str, Any]] = group) -> float | None:
+                values = [ln[key] for ln in group if ln[key] is not None]
+                return statistics.fmean(values) if values else None
+
+            out.append(
+                f"| {row} | {group[0]['n_categories']} | {len(group)} | "
+                f"{_pct(mean('heldout_acc30'))} | {_pct(mean('heldout_acc30_asymmetric'))} | "
+                f"{_pct(mean('val_acc30'))} | {_pct(mean('frame_agree30'))} |"
+            )
+        out += ["", "![held-out accuracy against training categories](scale.png)"]
+    if control:
+        out += [
+            "",
+            "## Per-category control",
+            "",
+            "Each per-category model (Ours^cat, trained on that category alone, same budget) "
+            "against the category-agnostic model on the same category's `val` images.",
+            "",
+            "| category | seed | per-category Acc@30 | agnostic Acc@30 | agnostic - per-category | "
+            "per-category median | agnostic median | held-out cat. Acc@30 (per-cat. / agnostic) |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for ln in control:
+            diff = ln["difference"]
+            out.append(
+                f"| {ln['category']} | {ln['seed']} | {_pct(ln['single_acc30'])} | "
+                f"{_pct(ln['agnostic_acc30'])} ({ln['agnostic_row'] or '-'}) | "
+                f"{'-' if diff is None else f'{100 * diff:+.1f} points'} | "
+                f"{_deg(ln['single_median_deg'])} | {_deg(ln['agnostic_median_deg'])} | "
+                f"{_pct(ln['single_heldout_acc30'])} / {_pct(ln['agnostic_heldout_acc30'])} |"
+            )
+    return out
+
+
+SCALE_COLUMNS = (
+    "row",
+    "seed",
+    "n_categories",
+    "heldout_acc30",
+    "heldout_acc30_asymmetric",
+    "heldout_median_deg",
+    "val_acc30",
+    "frame_agree30",
+    "categories",
+)
+CONTROL_COLUMNS = (
+    "category",
+    "seed",
+    "single_row",
+    "single_acc30",
+    "single_median_deg",
+    "agnostic_row",
+    "agnostic_n_categories",
+    "agnostic_acc30",
+    "agnostic_median_deg",
+    "difference",
+    "single_heldout_acc30",
+    "agnostic_heldout_acc30",
+)
+
+
 def write_outputs(
     results: Sequence[dict[str, Any]], settings: SweepSettings, total_s: float, data_prep_s: float
 ) -> None:
     """Write ``table.csv``, ``table.png``, ``summary.md``, ``study.json`` and ``sweep.json``
-    into ``OUT``."""
+    into ``OUT``; with runs of different numbers of training categories also ``scale.csv`` and
+    ``scale.png``, and with per-category runs ``control.csv``."""
     out = settings.out
     several = len(settings.seeds) > 1
     if several:
@@ -1144,10 +1425,18 @@ def write_outputs(
     else:
         _write_table(out / "table.csv", table_lines(results))
     _plot(out / "table.png", results, settings.seeds)
-    (out / "summary.md").write_text(_summary_md(results, settings, total_s, data_prep_s))
-    _write_json(
-        out / "study.json", study_records(results, _base_value(settings, "seed_everything"))
+    default_seed = _base_value(settings, "seed_everything")
+    scale, control = scale_lines(results, default_seed), control_lines(results, default_seed)
+    if len({ln["n_categories"] for ln in scale}) > 1:
+        _write_table(out / "scale.csv", scale, SCALE_COLUMNS)
+        _plot_scale(out / "scale.png", scale)
+    if control:
+        _write_table(out / "control.csv", control, CONTROL_COLUMNS)
+    summary = _summary_md(results, settings, total_s, data_prep_s)
+    (out / "summary.md").write_text(
+        "\n".join([summary.rstrip("\n"), *_scale_md(scale, control), ""])
     )
+    _write_json(out / "study.json", study_records(results, default_seed))
     _write_json(
         out / "sweep.json",
         {

@@ -1,0 +1,25 @@
+# Data-scale row (docs/study.md): the first 20 training categories of the transfer world
+# (lightning_canon.data.procedural.WORLDS), the same step budget and held-out categories.
+data:
+  init_args:
+    train_categories:
+      - car
+      - chair
+      - mug
+      - table
+      - airplane
+      - bus
+      - armchair
+      - kettle
+      - bottle
+      - bench
+      - truck
+      - sofa
+      - teapot
+      - desk
+      - helicopter
+      - can
+      - pail
+      - office_chair
+      - coffee_table
+      - cabinet

@@ -1,0 +1,5 @@
+# Per-category control (Ours^cat, docs/study.md): a model trained on airplane alone, the same step
+# budget; compared with the category-agnostic full row on airplane's held-out instances.
+data:
+  init_args:
+    train_categories: [airplane]

@@ -1,0 +1,34 @@
+# Transfer study base (docs/study.md, "Transfer to new categories"): the study's method,
+# network and budget on the transfer world (docs/design.md section 11), whose 5 held-out
+# categories recombine the parts of its 22 training categories. Rows are this file alone
+# ("full", all 22 categories) or this file plus one diff from configs/scale/ (the first 2, 5,
+# 10, 20 training categories; one category alone, the per-category control), run by
+#   python -m lightning_canon.sweep --base configs/study_transfer.yaml --grid configs/scale/ \
+#       --out results/transfer --eval-limit 200 --mapping-limit 200
+#
+# PER-ROW BUDGET: max_steps 2000, as in study.yaml, whatever the number of categories; the last
+# checkpoint is evaluated. Generates data/synthetic_transfer/ once: 2700 sequences (100 per
+# category) x 8 views at 96 px; the training categories' train and val splits one category per
+# shard (train_categories picks files), held-out categories mixed. Measured: docs/study.md.
+base: study.yaml
+
+data:
+  init_args:
+    train_shards: data/synthetic_transfer/train-*.tar
+    val_shards: data/synthetic_transfer/val-*.tar              # 7 held-out instances per category
+    # The convention mapping: each category's first shard, its first 8 training sequences.
+    mapping_shards: data/synthetic_transfer/train-*-000000.tar
+    heldout_shards: data/synthetic_transfer/heldout-*.tar      # van, stool, jug, watering_can, vase
+    max_eval_groups: 176             # every mapping group (22 x 8) in the in-training check
+    synthetic:
+      out_dir: data/synthetic_transfer
+      world: transfer
+      shard_by_category: true
+      sequences: 2700
+      frames_per_sequence: 8
+      image_size: 96
+      seed: 0
+      val_fraction: 0.07
+      shard_size: 8
+      workers: 2
+      progress: false
