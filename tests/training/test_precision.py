@@ -67,7 +67,8 @@ def test_bf16_mixed_fit_validate_checkpoint_on_cpu(tmp_path, monkeypatch):
     raster: list[dict] = []
     _recorder(monkeypatch, alignment, "ransac_wahba", wahba, (0, 1, 2))  # src, dst, weights
     _recorder(monkeypatch, module_file, "solve_pnp_batch", pnp, (0, 1, 2))  # p2d, p3d, K
-    _recorder(monkeypatch, module_file, "rasterize", raster, (0, 2, 3, 4))  # V, K, R, t
+    _recorder(monkeypatch, module_file, "rasterize", raster, (2, 3, 4))  # K, R, t
+    _recorder(monkeypatch, module_file, "render_box", raster, (1, 2, 3))  # K, R, t (the cube)
     _recorder(monkeypatch, module_file, "correspondence_loss", losses_in, (0,))  # cos logits
     model.aligner.start_step = 0  # RANSAC from the first step
 
@@ -99,7 +100,7 @@ def test_bf16_mixed_fit_validate_checkpoint_on_cpu(tmp_path, monkeypatch):
     assert len(wahba) >= 4
     assert all(not c["autocast"] and c["dtypes"] == [torch.float32] * 3 for c in wahba), wahba
     assert raster and all(not c["autocast"] for c in raster)
-    assert all(c["dtypes"] == [torch.float32] * 4 for c in raster), raster
+    assert all(c["dtypes"] == [torch.float32] * 3 for c in raster), raster
     assert pnp and all(not c["autocast"] for c in pnp)
     assert all(c["dtypes"] == [torch.float64] * 3 for c in pnp), pnp
     # The parameters and the optimiser state stay fp32 (autocast casts on the fly).
