@@ -11,7 +11,6 @@ one run whatever else is running. The load average is recorded with every sectio
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -21,6 +20,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
+
+from lightning_canon.command_line import OneLineArgumentParser
 
 TARGETS = {
     "overhead_share": ("<=", 0.10),
@@ -300,7 +301,7 @@ def format_table(results: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Command-line entry point; returns the results dict."""
-    parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__)
+    parser = OneLineArgumentParser(prog="python -m benchmarks", description=__doc__)
     parser.add_argument("--json", default=None, help="also write the figures to this JSON file")
     parser.add_argument("--quick", action="store_true", help="fewer repeats (~2-3 min on 2 cores)")
     parser.add_argument("--out-dir", default="results/benchmarks", help="where plots go")

@@ -15,7 +15,6 @@ machine), and the medians compared.
 
 from __future__ import annotations
 
-import argparse
 import copy
 import json
 import statistics
@@ -26,6 +25,7 @@ from typing import Any
 import torch
 
 from benchmarks.bench_step import _network_pass, build_module, load_config
+from lightning_canon.command_line import OneLineArgumentParser
 
 
 def bench_compile(
@@ -106,7 +106,7 @@ def bench_compile(
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Command-line entry point; prints one line and returns the figures."""
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.bench_compile",
+    parser = OneLineArgumentParser(prog="python -m benchmarks.bench_compile",
                                      description=__doc__.splitlines()[0])  # fmt: skip
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--warmup", type=int, default=3)

@@ -11,12 +11,13 @@ deliver at least 3x that with 2 workers.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import tempfile
 import time
 from typing import Any
+
+from lightning_canon.command_line import OneLineArgumentParser
 
 
 def _cpu_seconds(pids: list[int]) -> float:
@@ -104,7 +105,7 @@ def bench_loader(
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = OneLineArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--shards", default=None, help="training shard pattern (default: generate)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--batches", type=int, default=30)

@@ -13,12 +13,12 @@ per-image time and that batch's linear extrapolation.
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import torch
 
 from benchmarks.bench_gpu import _module, synthetic_batch
+from lightning_canon.command_line import OneLineArgumentParser
 
 
 def bench_paper_step(vit: str = "l", groups: int = 1, views: int = 4, image_size: int = 256,
@@ -50,7 +50,7 @@ def bench_paper_step(vit: str = "l", groups: int = 1, views: int = 4, image_size
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = OneLineArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--vit", default="l", choices=["s", "l"])
     parser.add_argument("--groups", type=int, default=1)
     parser.add_argument("--views", type=int, default=4)

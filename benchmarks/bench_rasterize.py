@@ -6,12 +6,12 @@ median wall time of :func:`lightning_canon.geometry.rasterize.rasterize` over re
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import time
 
 import torch
 
+from lightning_canon.command_line import OneLineArgumentParser
 from lightning_canon.geometry.mesh import cube_mesh
 from lightning_canon.geometry.rasterize import rasterize
 from lightning_canon.geometry.rotations import random_rotation
@@ -113,7 +113,7 @@ def _bench(
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
+    parser = OneLineArgumentParser(description=__doc__)
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--size", type=int, default=64)
     parser.add_argument("--n-per-edge", type=int, default=14)

@@ -18,7 +18,6 @@ Usage: ``python benchmarks/bench_wahba.py [--threads T] [--repeats R]``.
 
 from __future__ import annotations
 
-import argparse
 import math
 import statistics
 import time
@@ -27,6 +26,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
+from lightning_canon.command_line import OneLineArgumentParser
 from lightning_canon.geometry.rotations import geodesic_deg, random_rotation
 from lightning_canon.geometry.wahba import (
     RansacWahbaResult,
@@ -257,7 +257,7 @@ def bench_ransac_wahba(
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = OneLineArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--groups", type=int, default=8)
     parser.add_argument("--views", type=int, default=4)
     parser.add_argument("--size", type=int, default=64)

@@ -29,7 +29,6 @@ Without CUDA the script prints one line, writes the summary saying so and exits 
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -47,6 +46,8 @@ from typing import Any
 import torch
 import yaml
 from lightning.pytorch.callbacks import Callback
+
+from lightning_canon.command_line import OneLineArgumentParser
 
 REPO = Path(__file__).resolve().parents[1]
 SECTIONS = ("bench", "train", "rasterize", "ddp")
@@ -450,7 +451,7 @@ def write_summary(summary: dict[str, Any], out: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry point; returns the exit code (0 also when no CUDA is present)."""
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.gpu_check",
+    parser = OneLineArgumentParser(prog="python -m benchmarks.gpu_check",
                                      description=__doc__.splitlines()[0])  # fmt: skip
     parser.add_argument("--out", required=True, help="folder for gpu_check.json and .md")
     parser.add_argument("--steps", type=int, default=50, help="training steps of the train run")

@@ -36,7 +36,6 @@ deleted RGB video, and a video path that leaves the dataset root.
 
 from __future__ import annotations
 
-import argparse
 import shutil
 import sqlite3
 import subprocess
@@ -54,6 +53,7 @@ from data_prep.uco3d_format import (
     undistort_pixels,
     write_ply_points,
 )
+from lightning_canon.command_line import OneLineArgumentParser
 
 __all__ = [
     "FAULTS",
@@ -603,7 +603,7 @@ def make_fixture(
 
 def main(argv: list[str] | None = None) -> None:
     """CLI: write a fake uCO3D tree (e.g. for measuring the converter's rate)."""
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = OneLineArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--root", required=True, type=Path)
     p.add_argument("--sequences", type=int, default=4)
     p.add_argument("--val", type=int, default=1, help="sequences in the val subset")

@@ -30,9 +30,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
+from lightning_canon.command_line import OneLineArgumentParser  # noqa: E402
+
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = OneLineArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--shards", nargs="+", required=True, help="training shard specs (paths/URLs)")
     p.add_argument("--via-memory", action="store_true", help="also read spec 1 from memory://")
     p.add_argument("--batches", type=int, default=20, help="batches timed per spec and run")

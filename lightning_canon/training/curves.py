@@ -7,10 +7,11 @@ be judged by the numbers that matter (held-out pose accuracy), not by its traini
 
 from __future__ import annotations
 
-import argparse
 import csv
 import math
 from pathlib import Path
+
+from lightning_canon.command_line import OneLineArgumentParser
 
 PANELS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("training loss", ("train/corr_ce", "train/mask_loss")),
@@ -66,7 +67,7 @@ def plot_curves(run_dir: str | Path, out: str | Path | None = None) -> Path:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = OneLineArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run_dir", help="a CSVLogger run folder, e.g. runs/demo/version_0")
     parser.add_argument("--out", default=None, help="PNG path (default: RUN_DIR/curves.png)")
     args = parser.parse_args(argv)
