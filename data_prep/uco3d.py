@@ -1215,25 +1215,11 @@ def _parse(argv: Sequence[str] | None) -> tuple[ConvertConfig, argparse.Namespac
         p.error(out_folder_problem(a.out))
     if a.parts is not None and a.parts < 1:
         p.error(f"--parts must be >= 1, got {a.parts}")
+    given = {f.name for f in fields(ConvertConfig)} & vars(a).keys() - {"part"}
     cfg = ConvertConfig(
-        root=a.root,
-        out=a.out,
-        set_list=a.set_list,
-        subset=a.subset,
-        views=a.views,
-        groups_per_sequence=a.groups_per_sequence,
-        min_views=a.min_views,
+        **{name: getattr(a, name) for name in given},
         cheap_frames=not a.random_frames,
-        size=a.size,
-        margin=a.margin,
-        sequences_per_shard=a.sequences_per_shard,
-        points=a.points,
         alignment=not a.no_alignment,
-        limit=a.limit,
-        seed=a.seed,
-        workers=a.workers,
-        decode_threads=a.decode_threads,
-        stage=a.stage,
     )
     return cfg, a
 

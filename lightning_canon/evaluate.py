@@ -21,7 +21,13 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-from lightning_canon.command_line import EXIT_BAD_INPUT, EXIT_OK, OneLineArgumentParser, run_command
+from lightning_canon.command_line import (
+    EXIT_BAD_INPUT,
+    EXIT_OK,
+    OneLineArgumentParser,
+    add_checkpoint_arguments,
+    run_command,
+)
 from lightning_canon.eval.evaluation import (
     collect_predictions,
     evaluate,
@@ -81,12 +87,6 @@ def _parser() -> argparse.ArgumentParser:
         "saved in the checkpoint)",
     )
     parser.add_argument("--num-workers", type=int, default=0, help="dataloader workers")
-    parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
-    parser.add_argument(
-        "--trust-checkpoint",
-        action="store_true",
-        help="allow checkpoints that need full unpickling (can run code)",
-    )
     parser.add_argument(
         "--mask-threshold",
         type=float,
@@ -99,7 +99,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--seed", type=int, default=0, help="random init of --untrained")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
-    parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    add_checkpoint_arguments(parser)
     return parser
 
 
@@ -136,26 +136,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit code (see the module docstring)."""
 
     def body(args: argparse.Namespace) -> int:
-        report = evaluate(
-            args.ckpt,
-            args.data,
-            mapping_from=args.mapping_from,
-            out=args.out,
-            benchmark=args.benchmark,
-            readout=args.readout,
-            limit=args.limit,
-            mapping_limit=args.mapping_limit,
-            batch_size=args.batch_size,
-            split=args.split,
-            crop_size=args.crop_size,
-            num_workers=args.num_workers,
-            device=args.device,
-            trust_checkpoint=args.trust_checkpoint,
-            progress=not args.no_progress,
-            mask_threshold=args.mask_threshold,
-            untrained=args.untrained,
-            seed=args.seed,
-        )
+        options = {k: v for k, v in vars(args).items() if k not in ("no_progress", "debug")}
+        report = evaluate(**options, progress=not args.no_progress)
         _print_summary(report)
         return EXIT_OK
 

@@ -37,11 +37,11 @@ import numpy as np
 
 from lightning_canon.eval.benchmarks.common import EntryFault, EvalRecord
 from lightning_canon.eval.benchmarks.pascal3d import (
-    cad_to_object_frame,
     resolve_categories,
+    viewpoint_record,
     viewpoint_to_opencv,
 )
-from lightning_canon.eval.symmetry import normalize_category, symmetry_of
+from lightning_canon.eval.symmetry import normalize_category
 
 __all__ = ["NAME", "ImageNet3DAdapter", "read_off_vertices"]
 
@@ -176,20 +176,16 @@ class ImageNet3DAdapter:
                 if verts is not None and len(verts):
                     step = max(1, len(verts) // MAX_POINTS)
                     points = verts[::step][:MAX_POINTS]
-            R_obj, points = cad_to_object_frame(cam.R, points)
             out.append(
-                EvalRecord(
+                viewpoint_record(
+                    cam,
+                    points,
                     key=f"{entry.replace('/', '_')}_{k:02d}",
                     category=category,
                     source=NAME,
                     split=split,
                     box=box,
-                    K=cam.K,
-                    R_gt=R_obj,
-                    t_gt=cam.t,
-                    symmetry=symmetry_of(category, default=1),
                     image_path=image_path,
-                    points=points,
                     extra={"object_status": str(obj.get("object_status", ""))},
                 )
             )

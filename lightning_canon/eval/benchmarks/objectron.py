@@ -54,78 +54,22 @@ NAME = "objectron"
 DEFAULT_FRAME_STRIDE = 30
 MAX_K_RESIDUAL_PX = 1.0
 
-# (message, [(field, number, type, label, type_name)]) with descriptor enums spelled as ints:
-# type 1 double, 2 float, 5 int32, 8 bool, 9 string, 11 message, 14 enum; label 1 opt, 3 rep.
-_SCHEMA: tuple[tuple[str, tuple[tuple[str, int, int, int, str], ...]], ...] = (
-    ("NormalizedPoint2D", (("x", 1, 2, 1, ""), ("y", 2, 2, 1, ""), ("depth", 3, 2, 1, ""))),
-    ("Point3D", (("x", 1, 2, 1, ""), ("y", 2, 2, 1, ""), ("z", 3, 2, 1, ""))),
-    (
-        "AnnotatedKeyPoint",
-        (
-            ("id", 1, 5, 1, ""),
-            ("point_3d", 2, 11, 1, "Point3D"),
-            ("point_2d", 3, 11, 1, "NormalizedPoint2D"),
-        ),
-    ),
-    (
-        "ObjectAnnotation",
-        (
-            ("object_id", 1, 5, 1, ""),
-            ("keypoints", 2, 11, 3, "AnnotatedKeyPoint"),
-            ("visibility", 3, 2, 1, ""),
-        ),
-    ),
-    (
-        "ARCamera",
-        (
-            ("transform", 3, 2, 3, ""),
-            ("image_resolution_width", 5, 5, 1, ""),
-            ("image_resolution_height", 6, 5, 1, ""),
-            ("intrinsics", 7, 2, 3, ""),
-            ("projection_matrix", 8, 2, 3, ""),
-            ("view_matrix", 9, 2, 3, ""),
-        ),
-    ),
-    (
-        "FrameAnnotation",
-        (
-            ("frame_id", 1, 5, 1, ""),
-            ("annotations", 2, 11, 3, "ObjectAnnotation"),
-            ("camera", 3, 11, 1, "ARCamera"),
-            ("timestamp", 4, 1, 1, ""),
-            ("plane_center", 5, 2, 3, ""),
-            ("plane_normal", 6, 2, 3, ""),
-        ),
-    ),
-    (
-        "KeyPoint",
-        (
-            ("x", 1, 2, 1, ""),
-            ("y", 2, 2, 1, ""),
-            ("z", 3, 2, 1, ""),
-            ("confidence_radius", 4, 2, 1, ""),
-            ("name", 5, 9, 1, ""),
-            ("hidden", 6, 8, 1, ""),
-        ),
-    ),
-    (
-        "Object",
-        (
-            ("id", 1, 5, 1, ""),
-            ("category", 2, 9, 1, ""),
-            ("type", 3, 5, 1, ""),  # an enum on the wire is a varint: int32 reads it
-            ("rotation", 4, 2, 3, ""),
-            ("translation", 5, 2, 3, ""),
-            ("scale", 6, 2, 3, ""),
-            ("keypoints", 7, 11, 3, "KeyPoint"),
-            ("method", 8, 5, 1, ""),
-        ),
-    ),
-    (
-        "Sequence",
-        (("objects", 1, 11, 3, "Object"), ("frame_annotations", 2, 11, 3, "FrameAnnotation")),
-    ),
-)
+# One message a line: "field number type", a message type by its name, "*" for repeated (the
+# enum ``Object.type`` reads as the varint int32 it is on the wire).
+_SCHEMA = """
+NormalizedPoint2D: x 1 float, y 2 float, depth 3 float
+Point3D: x 1 float, y 2 float, z 3 float
+AnnotatedKeyPoint: id 1 int32, point_3d 2 Point3D, point_2d 3 NormalizedPoint2D
+ObjectAnnotation: object_id 1 int32, keypoints 2 AnnotatedKeyPoint*, visibility 3 float
+ARCamera: transform 3 float*, image_resolution_width 5 int32, image_resolution_height 6 int32,
+    intrinsics 7 float*, projection_matrix 8 float*, view_matrix 9 float*
+FrameAnnotation: frame_id 1 int32, annotations 2 ObjectAnnotation*, camera 3 ARCamera,
+    timestamp 4 double, plane_center 5 float*, plane_normal 6 float*
+KeyPoint: x 1 float, y 2 float, z 3 float, confidence_radius 4 float, name 5 string, hidden 6 bool
+Object: id 1 int32, category 2 string, type 3 int32, rotation 4 float*, translation 5 float*,
+    scale 6 float*, keypoints 7 KeyPoint*, method 8 int32
+Sequence: objects 1 Object*, frame_annotations 2 FrameAnnotation*
+"""
 _PACKAGE = "lightning_canon.objectron"
 
 
@@ -137,17 +81,26 @@ def messages() -> dict[str, Any]:
     fdp = descriptor_pb2.FileDescriptorProto(
         name="lightning_canon_objectron.proto", package=_PACKAGE, syntax="proto3"
     )
-    for msg_name, fields in _SCHEMA:
+    Field = descriptor_pb2.FieldDescriptorProto
+    names = []
+    for line in _SCHEMA.replace(",\n    ", ", ").strip().splitlines():
+        msg_name, fields = line.split(": ")
         msg = fdp.message_type.add(name=msg_name)
-        for name, number, ftype, label, type_name in fields:
-            f = msg.field.add(name=name, number=number, type=ftype, label=label)
-            if type_name:
-                f.type_name = f".{_PACKAGE}.{type_name}"
+        names.append(msg_name)
+        for spec in fields.split(", "):
+            name, number, kind = spec.split()
+            label = Field.LABEL_REPEATED if kind.endswith("*") else Field.LABEL_OPTIONAL
+            kind = kind.rstrip("*")
+            f = msg.field.add(name=name, number=int(number), label=label)
+            if kind[0].isupper():
+                f.type, f.type_name = Field.TYPE_MESSAGE, f".{_PACKAGE}.{kind}"
+            else:
+                f.type = Field.Type.Value(f"TYPE_{kind.upper()}")
     pool = descriptor_pool.DescriptorPool()
     pool.Add(fdp)
     return {
         name: message_factory.GetMessageClass(pool.FindMessageTypeByName(f"{_PACKAGE}.{name}"))
-        for name, _ in _SCHEMA
+        for name in names
     }
 
 

@@ -74,6 +74,7 @@ __all__ = [
     "objects_from_record",
     "read_ids",
     "resolve_categories",
+    "viewpoint_record",
     "viewpoint_to_opencv",
 ]
 
@@ -175,6 +176,13 @@ def cad_to_object_frame(
     if points_cad is None:
         return R, None
     return R, np.asarray(points_cad, dtype=np.float64).reshape(-1, 3) @ CAD_TO_OBJECT.T
+
+
+def viewpoint_record(cam: ViewpointCamera, points_cad: np.ndarray | None, **fields) -> EvalRecord:
+    """The record of an object seen by ``cam``: pose and points in the +y-up object frame."""
+    R_obj, points = cad_to_object_frame(cam.R, points_cad)
+    symmetry = symmetry_of(fields["category"], default=1)
+    return EvalRecord(K=cam.K, R_gt=R_obj, t_gt=cam.t, symmetry=symmetry, points=points, **fields)
 
 
 def resolve_categories(
@@ -374,21 +382,17 @@ def objects_from_record(
             idx = int(np.asarray(cad_index).reshape(-1)[0]) - 1
             cad = models[idx] if 0 <= idx < len(models) else None
         points, points_2d, names = _keypoints(obj, cad)
-        R_obj, points = cad_to_object_frame(cam.R, points)
         flags = {f: int(np.asarray(mat_field(obj, f, 0)).reshape(-1)[0]) for f in _FLAGS}
         out.append(
-            EvalRecord(
+            viewpoint_record(
+                cam,
+                points,
                 key=f"{key_prefix}_{k:02d}",
                 category=category,
                 source=source,
                 split=split,
                 box=box,
-                K=cam.K,
-                R_gt=R_obj,
-                t_gt=cam.t,
-                symmetry=symmetry_of(category, default=1),
                 image_path=image_path,
-                points=points,
                 points_2d=points_2d,
                 extra={**flags, "keypoints": names},
             )
