@@ -203,22 +203,17 @@ def convert(
             try:
                 results = adapter.load(root, entry, split)
             except EntryFault as fault:
-                skipped.append({"entry": entry, "reason": fault.reason, "detail": fault.detail})
-                continue
+                results = [fault]
             for result in results:
                 if limit is not None and written >= limit:
                     break
-                if isinstance(result, EntryFault):
-                    skipped.append(
-                        {"entry": entry, "reason": result.reason, "detail": result.detail}
-                    )
-                    continue
                 try:
+                    if isinstance(result, EntryFault):
+                        raise result
                     group = record_to_group(result, size=size)
                 except EntryFault as fault:
-                    skipped.append(
-                        {"entry": result.key, "reason": fault.reason, "detail": fault.detail}
-                    )
+                    where = entry if fault is result else result.key
+                    skipped.append({"entry": where, "reason": fault.reason, "detail": fault.detail})
                     continue
                 if group.key in keys:
                     skipped.append({"entry": result.key, "reason": "duplicate_key", "detail": ""})
@@ -295,18 +290,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parse(argv)
     try:
         build_adapter(args.name, args.frame_stride, args.categories, args.objectron_source)
-        manifest = convert(
-            args.name,
-            args.root,
-            args.out,
-            split=args.split,
-            size=args.size,
-            limit=args.limit,
-            samples_per_shard=args.samples_per_shard,
-            frame_stride=args.frame_stride,
-            categories=args.categories,
-            objectron_source=args.objectron_source,
-        )
+        manifest = convert(**vars(args))
     except (BenchmarkInputError, ValueError) as exn:
         print(f"python -m data_prep.benchmarks: error: {exn}", file=sys.stderr)
         return 2

@@ -9,41 +9,15 @@ Usage::
     python -m data_prep.uco3d index --root UCO3D_ROOT [--set-list L] [--subset S] --out OUT
     python -m data_prep.uco3d merge --out OUT [--subset S] [--parts P]
 
-What one sequence becomes: ``G`` shard samples (default 1) of ``V`` views each (default 24),
-picked by stratified temporal sampling (the annotated frames, sorted by timestamp, cut into ``V``
-equal strata; sample ``g`` takes the ``g``-th cheapest frame of each stratum to decode, ties in a
-random order seeded by the sequence name). The training loader draws its K views from the V on
-every visit. Each view is undistorted, cropped and resized in one resampling: a square crop
-centred on the box of the undistorted mask, of side ``(1 + 2 * margin) * max(box w, box h)``,
-stored at ``S x S``, with ``valid`` = 0 where the crop leaves the original frame. Cameras leave
-the one adapter (:func:`data_prep.uco3d_format.pytorch3d_ndc_to_opencv`) as OpenCV cameras of the
-undistorted pinhole image, and are expressed in the normalised sequence frame ``x_seq = scale *
-R_seq_src @ (x_src - center_src)``: ``R_seq_src`` is the stored uCO3D alignment rotation
-(``R_a.T`` of ``X_aligned = s * (X @ R_a + T_a)``; its ``s`` and ``T_a`` drop out of the
-normalisation), or the identity with ``--no-alignment`` (the no-PCA ablation), or the robust PCA
-frame where a sequence has no stored alignment; ``center_src`` and ``scale`` make the 10/90
-%-quantile box of the segmented cloud centred with diagonal 1. ``points.npy`` holds up to ``P``
-points of that cloud.
-
-Scale and robustness: the sorted sequence list is cut into shards of ``N`` sequences; shard ``i``
-is one unit of work (a process-pool task) written as ``{subset}-{i:06d}.tar.partial`` and renamed
-(or, for a URL ``--out``, staged locally and uploaded whole), then recorded by
-``parts/{subset}-{i:06d}.json``. ``--part I/P`` converts the contiguous shard range of part ``I``
-(:func:`part_range`) and writes ``parts/manifest.{subset}.part-I-of-P.json``; a part deletes only
-its own unfinished files, so parts run side by side on many machines (a Slurm array, Ray tasks:
-:func:`convert_ray`). :func:`merge` checks every shard of one complete set of parts once (size,
-sha256, listed exactly once) and writes ``manifest.json``; a run without ``--part`` is part
-``0/1`` and its merge. A rerun skips every shard whose record and tar are in place and redoes the
-rest, so an interrupted run finishes with the same bytes as an uninterrupted one (sampling is
-seeded by sequence name, members have fixed tar metadata), whichever way the work was split. A
-sequence with a missing cloud or video, an unreadable frame, an empty mask, malformed metadata or
-a path leaving the root is skipped and reported by kind; the run goes on. A fault of the whole
-run (a wrong root, set list or subset, metadata without the owner's tables and columns, the first
-:data:`PROBE_SEQUENCES` sequences all failing, nothing converted) raises
-:class:`ConversionError`: the command line prints one line and exits with status 2.
-``manifest.json`` (written last, by the merge) lists shards (with sha256), converted sequences
-and skipped ones with their reason. Nothing is written outside ``--out`` (and ``--stage`` for a
-URL) and no file name is derived from metadata (sample keys are sanitised).
+One sequence becomes ``G`` shard samples of ``V`` views (stratified in time), each view
+undistorted, cropped around the undistorted mask's box and resized in one resampling, with
+OpenCV cameras in the normalised sequence frame ``x_seq = scale * R_seq_src @ (x_src -
+center_src)`` (``R_seq_src`` the stored alignment, the identity with ``--no-alignment``, or the
+robust PCA frame). Shard ``i`` (``N`` sequences of the sorted list) is one unit of work; parts
+(``--part I/P``, :func:`convert_ray`) write their own records and :func:`merge` checks them all
+and writes ``manifest.json``; a rerun redoes only what is missing, with the same bytes. A bad
+sequence is skipped and reported by kind; a fault of the whole run raises
+:class:`ConversionError` (one line, exit status 2). The whole story: docs/uco3d.md.
 """
 
 from __future__ import annotations

@@ -9,40 +9,15 @@ Layout, as defined by its owner (facebookresearch/uco3d: ``uco3d/dataset_utils/o
                                                mask_video.mkv
                                                segmented_point_cloud.ply
 
-* The columns read here (all others are left alone) are, in ``frame_annots``:
-  ``sequence_name, frame_number, frame_timestamp, _image_size, _mask_mass, _viewpoint_R,
-  _viewpoint_T, _viewpoint_focal_length, _viewpoint_principal_point,
-  _viewpoint_colmap_distortion_coeffs``; in ``sequence_annots``: ``sequence_name, category,
-  super_category, _video_path, _mask_video_path, _segmented_point_cloud_path, _alignment_R,
-  _alignment_T, _alignment_scale``. :class:`UCO3DMetadata` checks that they all exist when it
-  opens the file: a missing table or column is a :class:`MetadataError` (the whole dataset is
-  unreadable), never a per-sequence fault.
-* Array columns are the owner's ``TupleTypeFactory`` blobs: ``struct``-packed values in native
-  byte order (little-endian on every machine uCO3D was exported on), ``float`` columns float32
-  (``"f"``), ``int`` columns int32 (``"i"``), matrices row-major: ``_viewpoint_R`` and
-  ``_alignment_R`` are 9 float32, ``_viewpoint_T`` / ``_alignment_T`` 3, focal length and
-  principal point 2, the distortion 12, ``_image_size`` 2 int32 ``(H, W)``. A blob of another
-  length is a ``bad_annotation`` of its sequence.
-* Cameras are PyTorch3D row-vector cameras in isotropic NDC: ``X_cam = X_world @ R + T`` with
-  +X left, +Y up, +Z forward; ``focal_length`` and ``principal_point`` in NDC units of the
-  shorter image side. :func:`pytorch3d_ndc_to_opencv` is the only place converted from.
-* ``_viewpoint_colmap_distortion_coeffs`` are 12 coefficients that uCO3D hands to OpenCV as-is,
-  so they are OpenCV's 12-vector of the rational + thin-prism model in OpenCV's order
-  ``(k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4)`` (not ``k1..k6, p1, p2``), relative to the
-  pinhole intrinsics of the original frame.
-* ``_alignment_R`` / ``_alignment_T`` / ``_alignment_scale`` (per sequence) map the
-  reconstruction to the dataset's object-centric frame, row-vector form:
-  ``X_aligned = s * (X @ R_a + T_a)``; with column vectors ``x_aligned = s * (R_a.T @ x + T_a)``.
-  ``R_a`` and ``T_a`` may be NULL (no alignment); ``_alignment_scale`` is NOT NULL.
-* Frames live in the videos only; a frame is the video frame shown at ``frame_timestamp``
-  seconds (the uCO3D loader seeks it with ``cv2.CAP_PROP_POS_MSEC``). :class:`VideoReader`
-  decodes each video once, front to back, and keeps the frames asked for. The mask video holds
-  the foreground probability times 255 in every channel.
-
-Pixel convention here is the project's: continuous coordinates, pixel centres at integer + 0.5.
-PyTorch3D NDC and COLMAP agree with it; OpenCV's image functions put pixel centres on integers,
-so intrinsics are shifted by half a pixel on the way into ``cv2`` (the uCO3D loader skips that
-shift, a 0.5 px error).
+The columns read (:data:`FRAME_COLUMNS`, :data:`SEQUENCE_COLUMNS`) are checked when the file is
+opened: a missing one is a :class:`MetadataError`. Array columns are the owner's
+``TupleTypeFactory`` blobs (:func:`decode_blob`). Cameras are PyTorch3D row-vector cameras in
+isotropic NDC, ``X_cam = X_world @ R + T`` (+X left, +Y up); :func:`pytorch3d_ndc_to_opencv`
+is the only place converted from. The 12 distortion coefficients are OpenCV's, in OpenCV's
+order (:data:`DISTORTION_ORDER`). Frames live in the videos only, at ``frame_timestamp``
+seconds (:class:`VideoReader`). Pixels are continuous, centres at integer + 0.5; OpenCV's image
+functions put them on integers, so intrinsics shift by half a pixel on the way into ``cv2``.
+Details and sources: docs/uco3d.md.
 """
 
 from __future__ import annotations

@@ -5,49 +5,19 @@ Usage::
     python -m lightning_canon.predict --ckpt runs/demo/version_0/checkpoints/last.ckpt \
         photo.jpg [--mask photo_mask.png | --bbox x1,y1,x2,y2] [--K fx,fy,cx,cy] --out preds/
 
-For every image: load it (8/16-bit, grayscale, RGB, RGBA, palette; any size up to
-``--max-pixels``), crop around the object (the mask's box or ``--bbox``, padded by the training
-crop padding; the whole image when neither is given, or the alpha channel's box for an RGBA
-image with transparency), resize the crop to the network's crop size ``S`` with the intrinsics
-updated by the same pixel affine (:func:`~lightning_canon.geometry.cameras.crop_resize_camera`),
-and run :meth:`~lightning_canon.training.module.CanonModule.predict_pose`.
+Each image is cropped around the object (the mask's box or ``--bbox`` padded by the training
+crop padding, else the alpha channel's box, else the whole image), resized to the network's
+crop size with the intrinsics updated by the same pixel affine, ``K_crop = A @ K``
+(:func:`~lightning_canon.geometry.cameras.crop_resize_camera`), and run through
+:meth:`~lightning_canon.training.module.CanonModule.predict_pose`. The pose maps the canonical
+cube frame to the camera of the ORIGINAL image, ``x_cam = R @ x_cube + t``: the crop changes K,
+not the camera frame. ``t`` is in cube units (cube diagonal 1), i.e. up to the object's scale.
+Default intrinsics: ``fx = fy = max(H, W)``, principal point ``(W / 2, H / 2)`` (continuous
+pixels, centres at integer + 0.5).
 
-The pose maps the canonical cube frame to the camera of the ORIGINAL image,
-``x_cam = R @ x_cube + t``: a crop-and-resize is a pixel affine applied after the projection
-(``K_crop = A @ K``), so the camera frame, and with it ``R`` and ``t``, is the same for the crop
-and for the original image. ``t`` is in cube units (cube diagonal 1), i.e. up to the object's
-unknown scale; its direction is meaningful, its length only relative to the object size.
-
-Default intrinsics when ``--K`` is not given: ``fx = fy = max(H, W)`` (a field of view of about
-53 degrees across the longer side) and the principal point at the image centre ``(W / 2, H / 2)``
-(continuous pixel coordinates, pixel centres at integer + 0.5). A wrong focal length mostly
-biases the translation; the rotation is fairly robust to it.
-
-Outputs per image in ``--out``: ``<stem>.pose.json`` (R, t up to scale, confidence, inliers,
-``ok``; ``"status": "no_pose"`` with a reason when no object or no pose was found) and
-``<stem>.overlay.png`` (left: the image with the predicted cube axes, x red, y green, z blue;
-right: the correspondence colour map, vertex xyz -> RGB, on the object pixels). ``<stem>`` is
-the image's file stem; images whose stems collide (``x/d/a.png`` and ``y/d/a.png``) are named
-by as many parent folders as tell them apart (``x_d_a``, ``y_d_a``), then by their extension,
-then by their position on the command line, so no output of a run overwrites another. An image
-given twice is a bad input.
-
-Exit codes: 0 every image has a pose; 3 at least one image has no pose (its JSON says why);
-2 bad input (missing or unreadable file, non-image, zero-size, too small (< 8 px a side) or
-too large image, mask of the wrong size, box outside the image, malformed ``--K``/``--bbox``,
-an ``--out`` that cannot be written, a ``--crop-size`` the network cannot take, a ``--device``
-that is unknown or absent, a checkpoint that is not a lightning_canon one, is corrupt, or needs
-``--trust-checkpoint``; the arguments are checked before the model is loaded);
-1 an unexpected internal error.
-Errors print one line on stderr; ``--debug`` shows the traceback instead.
-
-Checkpoints are read safely by :func:`lightning_canon.checkpoint.load_checkpoint`
-(``torch.load(weights_only=True)``, names checked against :mod:`lightning_canon.allowlist`; a
-file that needs full unpickling or names other code is refused unless ``--trust-checkpoint``,
-which you should only give for files you made or trust). The crop size and padding are the
-training run's, stored in the checkpoint with the datamodule's hyperparameters
-(:func:`lightning_canon.checkpoint.crop_settings`); ``--crop-size`` overrides the size, and a
-checkpoint that does not record it gets a guess and a warning.
+Inputs, outputs (``<stem>.pose.json``, ``<stem>.overlay.png``), output names, exit codes (0 all
+posed, 3 some image without a pose, 2 bad input, 1 internal error) and the crop settings read
+from the checkpoint: docs/inference.md.
 """
 
 from __future__ import annotations
@@ -803,7 +773,7 @@ def run_cli(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the exit code (see the module docstring)."""
+    """Entry point; returns the exit code (docs/inference.md)."""
     return run_command(_parser(), argv, run_cli)
 
 

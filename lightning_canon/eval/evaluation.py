@@ -1,46 +1,17 @@
 """Single-view evaluation of a checkpoint with the paper's protocol (the library behind
-``python -m lightning_canon.evaluate``).
+``python -m lightning_canon.evaluate``; protocols, data arguments and output files:
+docs/inference.md).
 
 Every view of every evaluation sample is a single-image query: the crop (mask box plus the
 training crop padding, resized to the network's crop size, K updated) goes through
 :meth:`~lightning_canon.training.module.CanonModule.predict_pose` and the predicted
 ``R_cam_cube`` is compared with the ground truth ``R_cam_obj`` (docs/design.md section 10).
-
 The learned frame differs from a dataset's object frame by a fixed rotation per category,
-``R_gt ~ R_pred @ B_c``. The scoring is :mod:`lightning_canon.eval.protocol`, the one that
-validation during training logs. Three protocols are reported, each with the plain geodesic error
-(``raw``) and the symmetry-aware error (``symmetric``: classes 1, 2, 4 minimise over
-``R_y(2 pi k / s)`` on the object side, class 0 compares up axes only):
-
-- ``mapped``: ``B_c`` fitted on ``--mapping-from`` (training sequences WITH ground truth;
-  chordal mean, symmetry-aware with each image's own class, robust,
-  :func:`~lightning_canon.eval.protocol.fit_mappings`) and applied to the test predictions. A
-  test category absent from the mapping set (e.g. the synthetic world's held-out categories)
-  uses the mapping pooled over the mapping set's asymmetric (class 1) images
-  (``mapping_source = global``): the frame is meant to be shared by all categories. This is
-  the headline number.
-- ``unmapped``: the raw predictions, ``B = I``.
-- ``oracle``: per category, the best of the 24 cube rotations by symmetry-aware Acc@30 (ties
-  broken by the median) chosen ON THE TEST SET (the research code's protocol). It is tuned on
-  the data it scores, so it is an upper bound, always labelled ORACLE and never the headline.
-
-Without ``--mapping-from`` only ``unmapped`` and ``oracle`` are reported, and a warning says
-so. A failed PnP counts as a 180 degree error (a miss at every threshold) and is also reported
-as the PnP failure rate.
-
-Outputs in ``--out``: ``summary.json`` (everything), ``summary.csv`` (one row per protocol x
-error x scope, scope = ``overall``, ``category_mean`` or ``symmetry_<s>``), ``per_category.csv``
-(one row per category x protocol x error), ``per_image.csv``, and ``accuracy_by_symmetry.png``.
-
-Data arguments take a folder, a glob, a brace pattern or a comma list of shards. For a folder,
-``--data`` reads ``test-*.tar``, else ``heldout-*.tar``, else ``val-*.tar``, else every
-``*.tar`` (``--split NAME`` picks ``NAME-*.tar``); ``--mapping-from`` reads ``train-*.tar``,
-else every ``*.tar``. So ``--benchmark synthetic --data DIR --mapping-from DIR`` evaluates the
-synthetic world's held-out categories with the mapping fitted on its training split.
-
-Checkpoints load as in :mod:`lightning_canon.checkpoint` (``weights_only=True``;
-``trust_checkpoint`` for files that need full unpickling), with the crop settings stored in the
-checkpoint.
+``R_gt ~ R_pred @ B_c``; the scoring is :mod:`lightning_canon.eval.protocol`, the one that
+validation during training logs: ``mapped`` (``B_c`` fitted on ``--mapping-from``, the
+headline), ``unmapped`` (``B = I``) and ``oracle`` (the best of the 24 cube rotations chosen ON
+THE TEST SET: an upper bound, always labelled ORACLE), each with the ``raw`` and the
+``symmetric`` error. A failed PnP counts as a 180 degree error.
 """
 
 from __future__ import annotations
