@@ -132,7 +132,8 @@ def check_output_folder(out: str | Path, flag: str = "--out") -> Path:
         with tempfile.TemporaryFile(dir=existing):
             pass
     except OSError as exn:
-        raise InputError(f"{flag} {out}: cannot write in {existing} ({exn.strerror})") from None
+        reason = exn.strerror or type(exn).__name__
+        raise InputError(f"{flag} {out}: cannot write in {existing} ({reason})") from None
     return out
 
 

@@ -147,13 +147,6 @@ def load_image(path: str | Path, max_pixels: int = DEFAULT_MAX_PIXELS) -> Loaded
     orientation. The size is checked from the header before any pixel is decoded: at least
     ``MIN_IMAGE_SIDE`` (8) pixels a side, at most ``max_pixels`` pixels.
 
-    Args:
-        path: image file.
-        max_pixels: refuse images with more than this many pixels.
-
-    Returns:
-        :class:`LoadedImage`.
-
     Raises:
         InputError: missing, empty, non-image, zero-size, too small, too large or undecodable
             file.
@@ -325,14 +318,8 @@ def crop_for_network(
         src = cv2.resize(rgb[: h2 * shrink, : w2 * shrink], (w2, h2), interpolation=cv2.INTER_AREA)
         src_valid = np.full((h2, w2), 255, np.uint8)
         if mask is not None:
-            src_mask = (
-                cv2.resize(
-                    mask[: h2 * shrink, : w2 * shrink].astype(np.float32),
-                    (w2, h2),
-                    interpolation=cv2.INTER_AREA,
-                )
-                > 0.5
-            )
+            cut = mask[: h2 * shrink, : w2 * shrink].astype(np.float32)
+            src_mask = cv2.resize(cut, (w2, h2), interpolation=cv2.INTER_AREA) > 0.5
         A_src = A.copy()
         A_src[:, :2] *= shrink
     M = affine_to_cv2(torch.from_numpy(A_src)).numpy()
@@ -434,21 +421,9 @@ def predict_image(
 
 
 def _no_pose(reason: str) -> dict[str, Any]:
-    return {
-        "ok": False,
-        "status": "no_pose",
-        "reason": reason,
-        "R": None,
-        "t": None,
-        "num_points": 0,
-        "num_inliers": 0,
-        "inlier_ratio": 0.0,
-        "entropy": float("nan"),
-        "box": None,
-        "crop": None,
-        "points3d": None,
-        "used": None,
-    }
+    empty = dict.fromkeys(("R", "t", "box", "crop", "points3d", "used"))
+    counts = {"num_points": 0, "num_inliers": 0, "inlier_ratio": 0.0, "entropy": float("nan")}
+    return {"ok": False, "status": "no_pose", "reason": reason, **empty, **counts}
 
 
 # ------------------------------------------------------------------------------------ output

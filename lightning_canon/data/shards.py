@@ -21,7 +21,6 @@ import io
 import os
 import re
 import tarfile
-import tempfile
 from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from types import TracebackType
@@ -29,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from lightning_canon.command_line import InputError, check_output_folder
 from lightning_canon.data import schema
 
 __all__ = [
@@ -48,20 +48,12 @@ _PREFIX_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*")
 
 
 def out_folder_problem(out: str | os.PathLike) -> str | None:
-    """Why ``out`` cannot be made a writable folder (``None`` when it can); nothing is created.
-
-    The nearest existing folder on the way to ``out`` must be a folder in which a temporary
-    file can be made (at once removed).
-    """
-    out = Path(out)
-    existing = next((p for p in (out, *out.parents) if p.exists()), Path.cwd())
-    if not existing.is_dir():
-        return f"--out {out}: {existing} exists and is not a folder"
+    """Why ``out`` cannot be made a writable folder (``None`` when it can); nothing is created
+    (:func:`lightning_canon.command_line.check_output_folder`)."""
     try:
-        with tempfile.TemporaryFile(dir=existing):
-            pass
-    except OSError as exn:
-        return f"--out {out}: {existing} is not writable ({exn.strerror or type(exn).__name__})"
+        check_output_folder(out)
+    except InputError as exn:
+        return str(exn)
     return None
 
 
