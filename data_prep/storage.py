@@ -22,6 +22,8 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlparse
 
+import fsspec
+
 __all__ = ["PARTIAL", "Store", "is_url"]
 
 PARTIAL = ".partial"
@@ -61,13 +63,13 @@ class Store:
         self.local = None if self.remote else _local_path(location)
         self._stage = Path(stage) if stage is not None else None
         self._options = storage_options or {}
-        self._fs: Any = None
-        self._root = ""
+        # Reading goes through fsspec for a folder too (its local filesystem); writing a local
+        # folder keeps the rename of a complete file.
         if self.remote:
-            import fsspec
-
             self._fs, self._root = fsspec.core.url_to_fs(self.location, **self._options)
-            self._root = self._root.rstrip("/")
+        else:
+            self._fs, self._root = fsspec.core.url_to_fs(str(self.local))
+        self._root = self._root.rstrip("/")
 
     def __repr__(self) -> str:
         return f"Store({self.location!r})"
@@ -84,22 +86,16 @@ class Store:
     # ---------------------------------------------------------------------------- reading
 
     def exists(self, name: str) -> bool:
-        if self.local is not None:
-            return (self.local / name).is_file()
         return bool(self._fs.isfile(self._remote(name)))
 
     def size(self, name: str) -> int | None:
         """Bytes of ``name``, or None if it is not there."""
         try:
-            if self.local is not None:
-                return (self.local / name).stat().st_size
             return int(self._fs.info(self._remote(name))["size"])
         except (FileNotFoundError, NotADirectoryError):
             return None
 
     def read_bytes(self, name: str) -> bytes:
-        if self.local is not None:
-            return (self.local / name).read_bytes()
         return bytes(self._fs.cat_file(self._remote(name)))
 
     def read_text(self, name: str) -> str:
@@ -108,42 +104,29 @@ class Store:
     def sha256(self, name: str) -> str:
         """sha256 of ``name``'s bytes, read in chunks."""
         digest = hashlib.sha256()
-        if self.local is not None:
-            stream: Any = open(self.local / name, "rb")
-        else:
-            stream = self._fs.open(self._remote(name), "rb")
-        with stream:
+        with self._fs.open(self._remote(name), "rb") as stream:
             while chunk := stream.read(_CHUNK):
                 digest.update(chunk)
         return digest.hexdigest()
 
     def list(self, folder: str = "", pattern: str = "*") -> list[str]:
         """Sorted names (relative to the store) of the files in ``folder`` matching ``pattern``."""
-        if self.local is not None:
-            base = self.local / folder
-            if not base.is_dir():
-                return []
-            found = [p.name for p in base.iterdir() if p.is_file()]
-        else:
-            base_remote = self._remote(folder).rstrip("/") if folder else self._root
-            self._fs.invalidate_cache(base_remote)  # other machines may have written since
-            try:
-                entries = self._fs.ls(base_remote, detail=True)
-            except FileNotFoundError:
-                return []
-            found = [
-                e["name"].rstrip("/").rsplit("/", 1)[-1] for e in entries if e["type"] == "file"
-            ]
+        if self.local is not None and not (self.local / folder).is_dir():
+            return []
+        base = self._remote(folder).rstrip("/") if folder else self._root
+        self._fs.invalidate_cache(base)  # other machines may have written since
+        try:
+            entries = self._fs.ls(base, detail=True)
+        except FileNotFoundError:
+            return []
+        found = [e["name"].rstrip("/").rsplit("/", 1)[-1] for e in entries if e["type"] == "file"]
         prefix = f"{folder.rstrip('/')}/" if folder else ""
         return sorted(prefix + n for n in found if fnmatch.fnmatchcase(n, pattern))
 
     # ---------------------------------------------------------------------------- writing
 
     def makedirs(self, folder: str = "") -> None:
-        if self.local is not None:
-            (self.local / folder).mkdir(parents=True, exist_ok=True)
-        else:
-            self._fs.makedirs(self._remote(folder) if folder else self._root, exist_ok=True)
+        self._fs.makedirs(self._remote(folder) if folder else self._root, exist_ok=True)
 
     def write_bytes(self, name: str, data: bytes, shared: bool = True) -> None:
         """Write ``name`` whole. ``shared``: other processes may write it at the same time (a
@@ -182,10 +165,7 @@ class Store:
             shutil.rmtree(staged.parent, ignore_errors=True)
 
     def remove(self, name: str) -> None:
-        if self.local is not None:
-            (self.local / name).unlink(missing_ok=True)
-        else:
-            try:
-                self._fs.rm_file(self._remote(name))
-            except FileNotFoundError:
-                pass
+        try:
+            self._fs.rm_file(self._remote(name))
+        except FileNotFoundError:
+            pass
