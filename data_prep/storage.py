@@ -111,15 +111,19 @@ class Store:
 
     def list(self, folder: str = "", pattern: str = "*") -> list[str]:
         """Sorted names (relative to the store) of the files in ``folder`` matching ``pattern``."""
-        if self.local is not None and not (self.local / folder).is_dir():
-            return []
-        base = self._remote(folder).rstrip("/") if folder else self._root
-        self._fs.invalidate_cache(base)  # other machines may have written since
-        try:
-            entries = self._fs.ls(base, detail=True)
-        except FileNotFoundError:
-            return []
-        found = [e["name"].rstrip("/").rsplit("/", 1)[-1] for e in entries if e["type"] == "file"]
+        if self.local is not None:  # links followed, which fsspec's local listing does not
+            base = self.local / folder
+            found = [p.name for p in base.iterdir() if p.is_file()] if base.is_dir() else []
+        else:
+            base_remote = self._remote(folder).rstrip("/") if folder else self._root
+            self._fs.invalidate_cache(base_remote)  # other machines may have written since
+            try:
+                entries = self._fs.ls(base_remote, detail=True)
+            except FileNotFoundError:
+                return []
+            found = [
+                e["name"].rstrip("/").rsplit("/", 1)[-1] for e in entries if e["type"] == "file"
+            ]
         prefix = f"{folder.rstrip('/')}/" if folder else ""
         return sorted(prefix + n for n in found if fnmatch.fnmatchcase(n, pattern))
 

@@ -118,7 +118,7 @@ def folder_of(url: str) -> str:
 
 
 def list_folder(folder: str) -> dict[str, int]:
-    """Names and sizes in bytes of the files directly in ``folder``."""
+    """Names and sizes in bytes of the files directly in ``folder`` (links followed)."""
     if not is_remote(folder):
         out = {}
         with os.scandir(folder) as entries:
@@ -136,13 +136,7 @@ def list_folder(folder: str) -> dict[str, int]:
 
 def read_text(url: str) -> str | None:
     """Text of file ``url``, or None when there is no such file."""
-    if not is_remote(url):
-        path = local_path(url)
-        if not os.path.isfile(path):
-            return None
-        with open(path, encoding="utf-8") as f:
-            return f.read()
-    fs, path = _fs(url)
+    fs, path = _fs(url if is_remote(url) else local_path(url))
     if not fs.isfile(path):
         return None
     with fs.open(path, "rb") as f:
