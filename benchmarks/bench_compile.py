@@ -106,8 +106,9 @@ def bench_compile(
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Command-line entry point; prints one line and returns the figures."""
-    parser = OneLineArgumentParser(prog="python -m benchmarks.bench_compile",
-                                     description=__doc__.splitlines()[0])  # fmt: skip
+    parser = OneLineArgumentParser(
+        prog="python -m benchmarks.bench_compile", description=__doc__.splitlines()[0]
+    )
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")

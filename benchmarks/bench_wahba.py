@@ -18,6 +18,7 @@ Usage: ``python benchmarks/bench_wahba.py [--threads T] [--repeats R]``.
 
 from __future__ import annotations
 
+import inspect
 import math
 import statistics
 import time
@@ -116,20 +117,15 @@ def _ransac_one_group_loop(
     return R, (w * inl).sum() / denom, ok, inl, (w * c).sum() / denom, converged
 
 
-def ransac_wahba_loop(
-    src: Tensor,
-    dst: Tensor,
-    weights: Tensor,
-    iterations: int = 100,
-    sample_size: int = 4,
-    inlier_deg: float = 25.0,
-    refine_steps: int = 3,
-    generator: torch.Generator | None = None,
-) -> RansacWahbaResult:
+def ransac_wahba_loop(src: Tensor, dst: Tensor, weights: Tensor, **options) -> RansacWahbaResult:
     """Reference loop version of :func:`ransac_wahba` (slow; host syncs; same maths).
 
-    Args and Returns: as :func:`ransac_wahba`.
+    Arguments, their defaults and the result: those of :func:`ransac_wahba`.
     """
+    bound = inspect.signature(ransac_wahba).bind(src, dst, weights, **options)
+    bound.apply_defaults()
+    names = ("iterations", "sample_size", "inlier_deg", "refine_steps", "generator")
+    iterations, sample_size, inlier_deg, refine_steps, generator = map(bound.arguments.get, names)
     _check_pairs(src, dst, weights)
     _check_ransac_args(iterations, sample_size, inlier_deg, refine_steps)
     G = src.shape[0]

@@ -451,8 +451,9 @@ def write_summary(summary: dict[str, Any], out: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry point; returns the exit code (0 also when no CUDA is present)."""
-    parser = OneLineArgumentParser(prog="python -m benchmarks.gpu_check",
-                                     description=__doc__.splitlines()[0])  # fmt: skip
+    parser = OneLineArgumentParser(
+        prog="python -m benchmarks.gpu_check", description=__doc__.splitlines()[0]
+    )
     parser.add_argument("--out", required=True, help="folder for gpu_check.json and .md")
     parser.add_argument("--steps", type=int, default=50, help="training steps of the train run")
     parser.add_argument("--groups", type=int, default=8, help="sequence groups per batch")
