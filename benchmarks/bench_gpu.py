@@ -20,7 +20,7 @@ from typing import Any
 import torch
 
 from benchmarks.bench_inference import bench_inference, cube_vertex_count, vit_s_net_config
-from benchmarks.bench_rasterize import bench_rasterize
+from benchmarks.bench_rasterize import bench_rasterize, cube_cameras
 from benchmarks.bench_step import build_module, load_config
 
 VIT_SIZES = {
@@ -37,18 +37,17 @@ def _module(vit: str, n_per_edge: int, image_size: int):
 
 def synthetic_batch(groups: int, views: int, size: int, device: str, seed: int = 0) -> dict:
     """A training batch of random crops whose cameras look at the cube from distance 2."""
-    from lightning_canon.geometry.rotations import random_rotation
-
     g = torch.Generator().manual_seed(seed)
-    n = groups * views
-    f = 1.6 * size
-    K = torch.tensor([[f, 0.0, size / 2], [0.0, f, size / 2], [0.0, 0.0, 1.0]]).expand(n, 3, 3)
+    image = torch.rand(groups, views, 3, size, size, generator=g)  # drawn before the cameras
+    K, R, t = (
+        x.reshape(groups, views, *x.shape[1:]) for x in cube_cameras(groups * views, size, g)
+    )
     return {
-        "image": torch.rand(groups, views, 3, size, size, generator=g).to(device),
+        "image": image.to(device),
         "valid": torch.ones(groups, views, size, size, dtype=torch.bool, device=device),
-        "K": K.reshape(groups, views, 3, 3).contiguous().to(device),
-        "R_cam_seq": random_rotation(n, generator=g).reshape(groups, views, 3, 3).to(device),
-        "t_cam_seq": torch.tensor([0.0, 0.0, 2.0]).expand(groups, views, 3).contiguous().to(device),
+        "K": K.contiguous().to(device),
+        "R_cam_seq": R.to(device),
+        "t_cam_seq": t.to(device),
     }
 
 

@@ -17,6 +17,22 @@ from lightning_canon.geometry.rasterize import rasterize
 from lightning_canon.geometry.rotations import random_rotation
 
 
+def cube_cameras(
+    n: int, size: int, generator: torch.Generator, dtype: torch.dtype = torch.float32, device="cpu"
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``n`` cameras looking at the cube's centre from distance 2, ``x_cam = R x + (0, 0, 2)``
+    with random rotations R, focal length ``1.6 size`` (the cube fills most of a ``size`` crop).
+
+    Returns:
+        ``(K (n, 3, 3) expanded, R (n, 3, 3), t (n, 3))``.
+    """
+    R = random_rotation(n, generator=generator, dtype=dtype).to(device)
+    t = torch.tensor([0.0, 0.0, 2.0], dtype=dtype, device=device).expand(n, 3).contiguous()
+    f = 1.6 * size
+    K = torch.tensor([[f, 0.0, size / 2], [0.0, f, size / 2], [0.0, 0.0, 1.0]], dtype=dtype)
+    return K.to(device).expand(n, 3, 3), R, t
+
+
 def bench_rasterize(
     batch: int = 32,
     size: int = 64,
@@ -30,9 +46,8 @@ def bench_rasterize(
 ) -> dict:
     """Median time of one ``rasterize`` call for ``batch`` random views of the cube.
 
-    Cameras look at the cube's centre from distance 2 (``x_cam = R x + (0, 0, 2)``) with
-    random rotations R and focal length ``1.6 size``, so the cube fills most of the image, as
-    in a crop around the object.
+    The cameras are :func:`cube_cameras`: the cube fills most of the image, as in a crop
+    around the object.
 
     Args:
         batch: number of views B.
@@ -54,62 +69,41 @@ def bench_rasterize(
     if threads is not None:
         torch.set_num_threads(threads)
     try:
-        return _bench(batch, size, n_per_edge, repeats, warmup, device, dtype, seed)
+        mesh = cube_mesh(n_per_edge, dtype=dtype, device=device)
+        K, R, t = cube_cameras(batch, size, torch.Generator().manual_seed(seed), dtype, device)
+
+        def once() -> torch.Tensor:
+            raster = rasterize(mesh.vertices, mesh.faces, K, R, t, size)
+            if raster.mask.is_cuda:
+                torch.cuda.synchronize()
+            return raster.mask
+
+        for _ in range(warmup):
+            mask = once()
+        times, cpu_times = [], []
+        for _ in range(repeats):
+            start, cpu_start = time.perf_counter(), time.process_time()
+            mask = once()
+            times.append(1e3 * (time.perf_counter() - start))
+            cpu_times.append(1e3 * (time.process_time() - cpu_start))
+        return {
+            "name": "rasterize",
+            "batch": batch,
+            "size": size,
+            "n_per_edge": n_per_edge,
+            "num_faces": int(mesh.faces.shape[0]),
+            "device": device,
+            "dtype": str(dtype).removeprefix("torch."),
+            "threads": torch.get_num_threads(),
+            "repeats": repeats,
+            "median_ms": statistics.median(times),
+            "min_ms": min(times),
+            "max_ms": max(times),
+            "median_cpu_ms": statistics.median(cpu_times),
+            "covered_fraction": float(mask.float().mean()),
+        }
     finally:
         torch.set_num_threads(previous_threads)
-
-
-def _bench(
-    batch: int,
-    size: int,
-    n_per_edge: int,
-    repeats: int,
-    warmup: int,
-    device: str,
-    dtype: torch.dtype,
-    seed: int,
-) -> dict:
-    generator = torch.Generator().manual_seed(seed)
-    mesh = cube_mesh(n_per_edge, dtype=dtype, device=device)
-    R = random_rotation(batch, generator=generator, dtype=dtype).to(device)
-    t = torch.tensor([0.0, 0.0, 2.0], dtype=dtype, device=device).expand(batch, 3).contiguous()
-    focal = 1.6 * size
-    K = torch.tensor(
-        [[focal, 0.0, size / 2], [0.0, focal, size / 2], [0.0, 0.0, 1.0]],
-        dtype=dtype,
-        device=device,
-    ).expand(batch, 3, 3)
-
-    def once() -> torch.Tensor:
-        raster = rasterize(mesh.vertices, mesh.faces, K, R, t, size)
-        if raster.mask.is_cuda:
-            torch.cuda.synchronize()
-        return raster.mask
-
-    for _ in range(warmup):
-        mask = once()
-    times, cpu_times = [], []
-    for _ in range(repeats):
-        start, cpu_start = time.perf_counter(), time.process_time()
-        mask = once()
-        times.append(1e3 * (time.perf_counter() - start))
-        cpu_times.append(1e3 * (time.process_time() - cpu_start))
-    return {
-        "name": "rasterize",
-        "batch": batch,
-        "size": size,
-        "n_per_edge": n_per_edge,
-        "num_faces": int(mesh.faces.shape[0]),
-        "device": device,
-        "dtype": str(dtype).removeprefix("torch."),
-        "threads": torch.get_num_threads(),
-        "repeats": repeats,
-        "median_ms": statistics.median(times),
-        "min_ms": min(times),
-        "max_ms": max(times),
-        "median_cpu_ms": statistics.median(cpu_times),
-        "covered_fraction": float(mask.float().mean()),
-    }
 
 
 def main() -> None:
@@ -121,16 +115,9 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--float64", action="store_true")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
-    args = parser.parse_args()
-    result = bench_rasterize(
-        batch=args.batch,
-        size=args.size,
-        n_per_edge=args.n_per_edge,
-        repeats=args.repeats,
-        device=args.device,
-        dtype=torch.float64 if args.float64 else torch.float32,
-        threads=args.threads,
-    )
+    options = vars(parser.parse_args())
+    dtype = torch.float64 if options.pop("float64") else torch.float32
+    result = bench_rasterize(**options, dtype=dtype)
     print(
         f"rasterize B={result['batch']} {result['size']}x{result['size']} "
         f"F={result['num_faces']} {result['dtype']} on {result['device']} "

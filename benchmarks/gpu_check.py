@@ -228,17 +228,12 @@ def rasterizer_check(
         ``max_point_diff`` and ``max_depth_diff`` (over pixels with the same triangle),
         ``median_ms`` and the rest of :func:`benchmarks.bench_rasterize.bench_rasterize`.
     """
-    from benchmarks.bench_rasterize import bench_rasterize
+    from benchmarks.bench_rasterize import bench_rasterize, cube_cameras
     from lightning_canon.geometry.mesh import cube_mesh
     from lightning_canon.geometry.rasterize import rasterize
-    from lightning_canon.geometry.rotations import random_rotation
 
     mesh = cube_mesh(n_per_edge)
-    g = torch.Generator().manual_seed(0)
-    R = random_rotation(batch, generator=g)
-    t = torch.tensor([0.0, 0.0, 2.0]).expand(batch, 3).contiguous()
-    f = 1.6 * size
-    K = torch.tensor([[f, 0.0, size / 2], [0.0, f, size / 2], [0.0, 0.0, 1.0]]).expand(batch, 3, 3)
+    K, R, t = cube_cameras(batch, size, torch.Generator().manual_seed(0))
     args = (mesh.vertices.float(), mesh.faces, K.contiguous(), R, t)
     ref = rasterize(*args, size)
     got = rasterize(*(a.to(device) for a in args), size)
