@@ -23,6 +23,7 @@ sequence is skipped and reported by kind; a fault of the whole run raises
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import math
@@ -819,6 +820,12 @@ def convert_part(
     elif pending:
         ctx = multiprocessing.get_context("spawn")
         progress = ctx.Queue()
+
+        def drain(timeout: float) -> None:  # the workers' ticks queued so far
+            with contextlib.suppress(queue.Empty):
+                while True:
+                    tick(progress.get(timeout=timeout))
+
         with ProcessPoolExecutor(
             max_workers=cfg.workers, mp_context=ctx, initializer=_init_worker, initargs=(progress,)
         ) as pool:
@@ -828,22 +835,14 @@ def convert_part(
             remaining = set(futures)
             try:
                 while remaining:
-                    try:
-                        while True:
-                            tick(progress.get(timeout=0.2))
-                    except queue.Empty:
-                        pass
+                    drain(0.2)
                     done, remaining = wait(remaining, timeout=0, return_when=FIRST_COMPLETED)
                     for fut in done:
                         records[futures[fut]] = fut.result()
             except BaseException:  # Ctrl-C or a dead worker: drop the queued shards, keep done ones
                 pool.shutdown(wait=False, cancel_futures=True)
                 raise
-            while True:  # ticks still in the queue
-                try:
-                    tick(progress.get(timeout=0.05))
-                except queue.Empty:
-                    break
+            drain(0.05)
     bar.close()
     summary = {
         "converter": "data_prep.uco3d",
