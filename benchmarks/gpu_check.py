@@ -256,73 +256,59 @@ def rasterizer_check(
     return result
 
 
+# Stacked onto configs/demo.yaml for the DDP smoke run; ddp_overrides fills in the paths.
+_DDP_OVERRIDES = """
+trainer:
+  devices: 2
+  strategy: ddp
+  precision: bf16-mixed
+  max_steps: 3
+  log_every_n_steps: 1
+  enable_progress_bar: false
+  enable_model_summary: false
+  logger: [{class_path: lightning.pytorch.loggers.CSVLogger, init_args: {name: ddp}}]
+model:
+  init_args:
+    n_per_edge: 4
+    net:
+      init_args:
+        backbone:
+          class_path: lightning_canon.models.ConvBackbone
+          init_args: {channels: [8, 16], first_stride: 2}
+        num_vertices: 56
+        decoder_channels: 16
+        mesh_dim: 16
+        mesh_depth: 1
+        mesh_heads: 2
+        mesh_ffn: 32
+        embed_dim: 16
+        mask_hidden: 8
+data:
+  init_args:
+    groups_per_batch: 2
+    views_per_group: 2
+    crop_size: 32
+    num_workers: 0
+    epoch_groups: 4
+    max_eval_groups: 2
+    synthetic: {sequences: 12, frames_per_sequence: 3, image_size: 48, seed: 0,
+                val_fraction: 0.2, workers: 1, progress: false}
+"""
+
+
 def ddp_overrides(root: Path, accelerator: str = "gpu") -> dict[str, Any]:
     """Config stacked onto ``configs/demo.yaml`` for the DDP smoke run: 2 devices, 3 steps,
     a tiny network, a tiny synthetic dataset generated under ``root``."""
-    data = root / "data"
-    return {
-        "trainer": {
-            "accelerator": accelerator,
-            "devices": 2,
-            "strategy": "ddp",
-            "precision": "bf16-mixed",
-            "max_steps": 3,
-            "log_every_n_steps": 1,
-            "enable_progress_bar": False,
-            "enable_model_summary": False,
-            "logger": [
-                {
-                    "class_path": "lightning.pytorch.loggers.CSVLogger",
-                    "init_args": {"save_dir": str(root / "runs"), "name": "ddp"},
-                }
-            ],
-        },
-        "model": {
-            "init_args": {
-                "net": {
-                    "init_args": {
-                        "backbone": {
-                            "class_path": "lightning_canon.models.ConvBackbone",
-                            "init_args": {"channels": [8, 16], "first_stride": 2},
-                        },
-                        "num_vertices": 56,
-                        "decoder_channels": 16,
-                        "mesh_dim": 16,
-                        "mesh_depth": 1,
-                        "mesh_heads": 2,
-                        "mesh_ffn": 32,
-                        "embed_dim": 16,
-                        "mask_hidden": 8,
-                    }
-                },
-                "n_per_edge": 4,
-            }
-        },
-        "data": {
-            "init_args": {
-                "train_shards": f"{data}/train-*.tar",
-                "val_shards": f"{data}/val-*.tar",
-                "mapping_shards": f"{data}/train-*.tar",
-                "heldout_shards": f"{data}/heldout-*.tar",
-                "groups_per_batch": 2,
-                "views_per_group": 2,
-                "crop_size": 32,
-                "num_workers": 0,
-                "epoch_groups": 4,
-                "max_eval_groups": 2,
-                "synthetic": {
-                    "out_dir": str(data),
-                    "sequences": 12,
-                    "frames_per_sequence": 3,
-                    "image_size": 48,
-                    "seed": 0,
-                    "val_fraction": 0.2,
-                    "workers": 1,
-                    "progress": False,
-                },
-            }
-        },
-    }
+    config = yaml.safe_load(_DDP_OVERRIDES)
+    data, trainer = root / "data", config["trainer"]
+    trainer["accelerator"] = accelerator
+    trainer["logger"][0]["init_args"]["save_dir"] = str(root / "runs")
+    data_args = config["data"]["init_args"]
+    data_args["synthetic"]["out_dir"] = str(data)
+    data_args["train_shards"] = data_args["mapping_shards"] = f"{data}/train-*.tar"
+    data_args["val_shards"] = f"{data}/val-*.tar"
+    data_args["heldout_shards"] = f"{data}/heldout-*.tar"
+    return config
 
 
 def ddp_smoke(root: Path, accelerator: str = "gpu", timeout: int = 900) -> dict[str, Any]:

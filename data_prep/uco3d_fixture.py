@@ -542,13 +542,8 @@ def make_fixture(
         super_category, category = categories[i % len(categories)]
         radii = np.array([0.5, 0.32, 0.2]) * rng.uniform(0.8, 1.2)
         f_px = rng.uniform(0.85, 1.0) * W
-        K = np.array(
-            [
-                [f_px, 0, W / 2 + rng.uniform(-3, 3)],
-                [0, f_px, H / 2 + rng.uniform(-3, 3)],
-                [0, 0, 1],
-            ]
-        )
+        cx, cy = W / 2 + rng.uniform(-3, 3), H / 2 + rng.uniform(-3, 3)
+        K = np.array([[f_px, 0, cx], [0, f_px, cy], [0, 0, 1]])
         distance = rng.uniform(2.0, 2.4)
         elevation = np.deg2rad(rng.uniform(15, 35))
         azimuth0 = rng.uniform(0, 2 * np.pi)

@@ -136,15 +136,7 @@ def crop_settings(
     before the datamodule saved its arguments), a ViT backbone's ``image_size``, else
     :data:`DEFAULT_CROP_SIZE` (these two are guesses: :attr:`LoadedCheckpoint.crop_warning`).
     The padding is ``crop_padding``, else the datamodule's, else the module's, else
-    :data:`DEFAULT_CROP_PADDING`.
-
-    Args:
-        checkpoint: the loaded checkpoint dictionary.
-        crop_size: override of the network's crop size.
-        crop_padding: override of the crop padding fraction.
-
-    Returns:
-        :class:`CropSettings`.
+    :data:`DEFAULT_CROP_PADDING`. ``checkpoint`` is the loaded checkpoint dictionary.
     """
     data = checkpoint.get(DATAMODULE_HPARAMS_KEY)
     data = data if isinstance(data, dict) else {}
@@ -214,23 +206,11 @@ def load_checkpoint(
 ) -> LoadedCheckpoint:
     """Load a :class:`~lightning_canon.training.module.CanonModule` checkpoint safely.
 
-    The file is first read with ``torch.load(weights_only=True, mmap=True)`` (tensors and plain
-    containers only; nothing is executed and tensor data is not read yet) and checked: it must
-    be a Lightning checkpoint of a CanonModule, and every class or function its hyperparameters
-    name (``class_path`` or any other string jsonargparse could import) must be allowed by
-    :mod:`lightning_canon.allowlist` (LightningCLI rebuilds the network from them, under the
-    same rule). A file that needs full unpickling, or names other code, is refused unless
-    ``trust``. The crop settings come from the checkpoint (:func:`crop_settings`).
-
-    Args:
-        path: the ``.ckpt`` file.
-        trust: allow full unpickling and code outside the allow-list (only for trusted files).
-        device: torch device for the model.
-        crop_size: override of the network's crop size.
-        crop_padding: override of the crop padding fraction.
-
-    Returns:
-        A :class:`LoadedCheckpoint`.
+    The file is first read with ``torch.load(weights_only=True, mmap=True)`` (nothing is
+    executed, tensor data is not read yet) and checked: a Lightning checkpoint of a CanonModule
+    whose hyperparameters name (``class_path`` or any other string jsonargparse could import)
+    only what :mod:`lightning_canon.allowlist` allows; otherwise refused unless ``trust`` (only
+    for trusted files). ``crop_size`` and ``crop_padding`` override :func:`crop_settings`.
 
     Raises:
         CheckpointError: missing, empty, corrupt, foreign or untrusted checkpoint, or a crop
