@@ -76,29 +76,18 @@ SEQUENCE_TABLE = "sequence_annots"
 SET_LISTS_TABLE = "set_lists"
 DISTORTION_ORDER = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4")
 
-FRAME_COLUMNS = (
-    "sequence_name",
-    "frame_number",
-    "frame_timestamp",
-    "_image_size",
-    "_mask_mass",
-    "_viewpoint_R",
-    "_viewpoint_T",
-    "_viewpoint_focal_length",
-    "_viewpoint_principal_point",
-    "_viewpoint_colmap_distortion_coeffs",
-    "_viewpoint_intrinsics_format",
+FRAME_COLUMNS = tuple(
+    """
+    sequence_name frame_number frame_timestamp _image_size _mask_mass _viewpoint_R _viewpoint_T
+    _viewpoint_focal_length _viewpoint_principal_point _viewpoint_colmap_distortion_coeffs
+    _viewpoint_intrinsics_format
+    """.split()
 )
-SEQUENCE_COLUMNS = (
-    "sequence_name",
-    "category",
-    "super_category",
-    "_video_path",
-    "_mask_video_path",
-    "_segmented_point_cloud_path",
-    "_alignment_R",
-    "_alignment_T",
-    "_alignment_scale",
+SEQUENCE_COLUMNS = tuple(
+    """
+    sequence_name category super_category _video_path _mask_video_path
+    _segmented_point_cloud_path _alignment_R _alignment_T _alignment_scale
+    """.split()
 )
 SET_LIST_COLUMNS = ("sequence_name", "frame_number", "subset")
 

@@ -40,27 +40,11 @@ from lightning_canon.eval.benchmarks.pascal3d import (
 __all__ = ["CATEGORY_SETS", "COMMON3D_CATEGORIES", "NAME", "ObjectNet3DAdapter"]
 
 NAME = "objectnet3d"
-COMMON3D_CATEGORIES = (
-    "backpack",
-    "bench",
-    "bicycle",
-    "bus",
-    "car",
-    "cellphone",
-    "chair",
-    "cup",
-    "hair_dryer",
-    "keyboard",
-    "laptop",
-    "microwave",
-    "motorbike",
-    "mouse",
-    "remote_control",
-    "sofa",
-    "suitcase",
-    "toaster",
-    "toilet",
-    "tvmonitor",
+COMMON3D_CATEGORIES = tuple(
+    """
+    backpack bench bicycle bus car cellphone chair cup hair_dryer keyboard laptop microwave
+    motorbike mouse remote_control sofa suitcase toaster toilet tvmonitor
+    """.split()
 )
 # "all": an empty selection keeps every category of the release
 CATEGORY_SETS: dict[str, tuple[str, ...]] = {"common3d": COMMON3D_CATEGORIES, "all": ()}

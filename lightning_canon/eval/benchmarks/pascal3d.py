@@ -79,19 +79,8 @@ __all__ = [
 ]
 
 NAME = "pascal3d"
-CATEGORIES = (
-    "aeroplane",
-    "bicycle",
-    "boat",
-    "bottle",
-    "bus",
-    "car",
-    "chair",
-    "diningtable",
-    "motorbike",
-    "sofa",
-    "train",
-    "tvmonitor",
+CATEGORIES = tuple(
+    "aeroplane bicycle boat bottle bus car chair diningtable motorbike sofa train tvmonitor".split()
 )
 # The 7 categories of Common3D's Pascal3D+ protocol (the paper's category-level comparison).
 COMMON3D_CATEGORIES = ("bicycle", "bus", "car", "chair", "motorbike", "sofa", "tvmonitor")
