@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+import yaml
 
 from benchmarks.bench_step import build_module, load_config
 
@@ -32,30 +33,26 @@ def cube_vertex_count(n_per_edge: int) -> int:
     return 6 * n_per_edge**2 - 12 * n_per_edge + 8
 
 
+_VIT_S_NET = """
+class_path: lightning_canon.models.CanonNet
+init_args:
+  backbone:
+    class_path: lightning_canon.models.TinyViTBackbone
+    init_args: {patch_size: 16, embed_dim: 384, depth: 12, num_heads: 6, layers: [3, 6, 9, 11]}
+  pyramid: vit
+"""
+
+
 def vit_s_net_config(num_vertices: int, image_size: int = 256) -> dict[str, Any]:
     """A CanonNet config with a random ViT-S/16 backbone (embed 384, depth 12, heads 6).
 
     The neck and mesh decoder keep the paper's sizes (docs/design.md section 6): 512-channel 64x64
     map for a 256 crop, 6 decoder layers, FFN 2048, 8 heads.
     """
-    return {
-        "class_path": "lightning_canon.models.CanonNet",
-        "init_args": {
-            "backbone": {
-                "class_path": "lightning_canon.models.TinyViTBackbone",
-                "init_args": {
-                    "image_size": image_size,
-                    "patch_size": 16,
-                    "embed_dim": 384,
-                    "depth": 12,
-                    "num_heads": 6,
-                    "layers": [3, 6, 9, 11],
-                },
-            },
-            "num_vertices": num_vertices,
-            "pyramid": "vit",
-        },
-    }
+    net = yaml.safe_load(_VIT_S_NET)
+    net["init_args"]["backbone"]["init_args"]["image_size"] = image_size
+    net["init_args"]["num_vertices"] = num_vertices
+    return net
 
 
 @contextlib.contextmanager
