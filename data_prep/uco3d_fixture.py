@@ -36,7 +36,6 @@ deleted RGB video, and a video path that leaves the dataset root.
 
 from __future__ import annotations
 
-import argparse
 import shutil
 import sqlite3
 import subprocess
@@ -54,6 +53,7 @@ from data_prep.uco3d_format import (
     undistort_pixels,
     write_ply_points,
 )
+from lightning_canon.command_line import OneLineArgumentParser
 
 __all__ = [
     "FAULTS",
@@ -542,13 +542,8 @@ def make_fixture(
         super_category, category = categories[i % len(categories)]
         radii = np.array([0.5, 0.32, 0.2]) * rng.uniform(0.8, 1.2)
         f_px = rng.uniform(0.85, 1.0) * W
-        K = np.array(
-            [
-                [f_px, 0, W / 2 + rng.uniform(-3, 3)],
-                [0, f_px, H / 2 + rng.uniform(-3, 3)],
-                [0, 0, 1],
-            ]
-        )
+        cx, cy = W / 2 + rng.uniform(-3, 3), H / 2 + rng.uniform(-3, 3)
+        K = np.array([[f_px, 0, cx], [0, f_px, cy], [0, 0, 1]])
         distance = rng.uniform(2.0, 2.4)
         elevation = np.deg2rad(rng.uniform(15, 35))
         azimuth0 = rng.uniform(0, 2 * np.pi)
@@ -603,7 +598,7 @@ def make_fixture(
 
 def main(argv: list[str] | None = None) -> None:
     """CLI: write a fake uCO3D tree (e.g. for measuring the converter's rate)."""
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = OneLineArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--root", required=True, type=Path)
     p.add_argument("--sequences", type=int, default=4)
     p.add_argument("--val", type=int, default=1, help="sequences in the val subset")
