@@ -23,6 +23,7 @@ from typing import Any, Protocol
 import torch
 from lightning.pytorch import LightningModule
 from lightning.pytorch.plugins.precision import MixedPrecision
+from lightning.pytorch.trainer.states import TrainerFn
 from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor, nn
 
@@ -209,10 +210,16 @@ class CanonModule(LightningModule):
 
     @property
     def alignment_step(self) -> int:
-        """The step the aligner runs at: the trainer's; outside a trainer, the step of the
-        loaded checkpoint, so that a sequence is aligned as validation at that step aligned it
-        (the identity before the aligner's ``start_step``, and the same RANSAC draws)."""
-        return self.global_step if self._trainer is not None else self._saved_step
+        """The step the aligner runs at: while fitting, the trainer's; otherwise the step of the
+        loaded checkpoint (or the trainer's, when later), so that a sequence is aligned as
+        validation at that step aligned it (the identity before the aligner's ``start_step``,
+        and the same RANSAC draws). ``trainer.validate(ckpt_path=...)`` restores the weights
+        but not the step, which then stays 0."""
+        if self._trainer is None:
+            return self._saved_step
+        if self.trainer.state.fn == TrainerFn.FITTING:
+            return self.global_step
+        return max(self.global_step, self._saved_step)
 
     @property
     def num_vertices(self) -> int:
