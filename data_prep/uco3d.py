@@ -712,7 +712,7 @@ def _check_inputs(cfg: ConvertConfig) -> None:
         raise ConversionError(str(e)) from e
 
 
-def _probe(cfg: ConvertConfig, names: Sequence[str]) -> None:
+def _check_first_sequences(cfg: ConvertConfig, names: Sequence[str]) -> None:
     """Convert sequences from the front until one succeeds; stop the run if none of the first
     :data:`PROBE_SEQUENCES` does (missing videos everywhere, a broken file, a wrong format)."""
     meta_db, set_index = _open_inputs(cfg)
@@ -775,7 +775,7 @@ def build_index(cfg: ConvertConfig) -> Path:
 
 
 def convert_part(
-    cfg: ConvertConfig, show_progress: bool = True, probe: bool = True
+    cfg: ConvertConfig, show_progress: bool = True, check_first: bool = True
 ) -> dict[str, Any]:
     """Convert (or resume) the shards of part ``cfg.part`` (all shards when None) and write its
     part manifest ``parts/manifest.<subset>.part-I-of-N.json``; return that manifest.
@@ -783,8 +783,8 @@ def convert_part(
     Args:
         cfg: settings.
         show_progress: draw a tqdm bar (sequences/s and ETA) on stderr.
-        probe: before converting, try sequences until one converts (a fault of the whole run
-            stops here); a driver that probed already passes False.
+        check_first: before converting, try sequences until one converts (a fault of the
+            whole run stops here); a driver that checked already passes False.
     """
     from tqdm import tqdm
 
@@ -796,8 +796,8 @@ def convert_part(
     tasks = [tasks[i] for i in own]
     records = {i: r for i, _ in tasks if (r := _shard_done(cfg, store, i)) is not None}
     pending = [(i, chunk) for i, chunk in tasks if i not in records]
-    if probe and pending and not any(r["converted"] for r in records.values()):
-        _probe(cfg, [name for _, chunk in pending for name in chunk])
+    if check_first and pending and not any(r["converted"] for r in records.values()):
+        _check_first_sequences(cfg, [name for _, chunk in pending for name in chunk])
     bar = tqdm(
         total=sum(len(c) for _, c in pending),
         unit="seq",
@@ -1067,7 +1067,7 @@ def convert(cfg: ConvertConfig, show_progress: bool = True) -> dict[str, Any]:
 
 
 def _ray_part(cfg: ConvertConfig) -> dict[str, Any]:
-    summary = convert_part(cfg, show_progress=False, probe=False)
+    summary = convert_part(cfg, show_progress=False, check_first=False)
     return {"part": summary["part"], "timing": summary["timing"]}
 
 
@@ -1076,7 +1076,7 @@ def convert_ray(
 ) -> dict[str, Any]:
     """Convert on a Ray cluster: one Ray task (one CPU) per part, then :func:`merge`.
 
-    The driver checks the inputs, builds the set-list index and probes the first sequences;
+    The driver checks the inputs, builds the set-list index and tries the first sequences;
     the tasks need the same ``--root`` path and ``--out`` (a shared folder or a URL).
 
     Args:
@@ -1098,7 +1098,7 @@ def convert_ray(
     _, names, tasks = _start(cfg)
     if not tasks:
         raise ConversionError(f"subset {cfg.subset!r} holds no sequence")
-    _probe(cfg, names)
+    _check_first_sequences(cfg, names)
     n = min(parts or len(tasks), len(tasks))
     if not ray.is_initialized():
         ray.init(address=address, log_to_driver=False)

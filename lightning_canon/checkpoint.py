@@ -93,6 +93,22 @@ class LoadedCheckpoint:
     global_step: int
     hyper_parameters: dict = field(default_factory=dict)
 
+    def eval_datamodule(
+        self, shards: list[str], batch_size: int, limit: int | None, num_workers: int = 2
+    ):
+        """A ``SequenceGroupDataModule`` over ``shards`` that crops as this checkpoint was
+        trained (``crop_size``, ``crop_padding``), reading at most ``limit`` groups."""
+        from lightning_canon.data.datamodule import SequenceGroupDataModule
+
+        return SequenceGroupDataModule(
+            train_shards=",".join(shards),
+            groups_per_batch=batch_size,
+            crop_size=self.crop_size,
+            crop_padding=self.crop_padding,
+            num_workers=num_workers,
+            max_eval_groups=limit,
+        )
+
     @property
     def crop_warning(self) -> str | None:
         """Why the crop size is a guess, naming ``--crop-size``; None when it is recorded."""

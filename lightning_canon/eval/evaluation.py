@@ -301,16 +301,7 @@ def collect_predictions(
     import torch
     from tqdm.auto import tqdm
 
-    from lightning_canon.data.datamodule import SequenceGroupDataModule
-
-    dm = SequenceGroupDataModule(
-        train_shards=",".join(shards),
-        groups_per_batch=batch_size,
-        crop_size=checkpoint.crop_size,
-        crop_padding=checkpoint.crop_padding,
-        num_workers=num_workers,
-        max_eval_groups=limit,
-    )
+    dm = checkpoint.eval_datamodule(shards, batch_size, limit, num_workers)
     bar = tqdm(
         total=_count_views(shards, limit) if progress else None,
         desc=desc,

@@ -240,15 +240,8 @@ def collect_frames(
 
     from lightning_canon.command_line import InputError
     from lightning_canon.data import schema
-    from lightning_canon.data.datamodule import SequenceGroupDataModule
 
-    dm = SequenceGroupDataModule(
-        train_shards=",".join(shards),
-        groups_per_batch=batch_size,
-        crop_size=checkpoint.crop_size,
-        crop_padding=checkpoint.crop_padding,
-        max_eval_groups=limit,
-    )
+    dm = checkpoint.eval_datamodule(shards, batch_size, limit)
     module = checkpoint.module
     loader = dm.eval_dataloader(",".join(shards), with_ground_truth=True, views="all")
     frames: list[Tensor] = []
