@@ -529,7 +529,7 @@ def category_shards(
         every: every category must have a shard; False: at least one must.
 
     Raises:
-        ValueError: a shard that holds several categories (its name names none), or no shard
+        ManifestError: a shard that holds several categories (its name names none), or no shard
             of a category named (``every``) or of any (not ``every``).
     """
     from lightning_canon.data.synthetic import category_of_shard
@@ -537,13 +537,13 @@ def category_shards(
     named = {shard: category_of_shard(shard) for shard in shards}
     mixed = [shard for shard, category in named.items() if category is None]
     if mixed:
-        raise ValueError(
+        raise ManifestError(  # train.py: one line, exit 2
             f"train_categories needs {what} written one category per shard "
             f"(data_prep.synthetic --shard-by-category); {mixed[0]} holds several"
         )
     missing = [c for c in categories if c not in set(named.values())]
     if missing and (every or len(missing) == len(categories)):
-        raise ValueError(f"train_categories: {what} hold no shard of {', '.join(missing)}")
+        raise ManifestError(f"train_categories: {what} hold no shard of {', '.join(missing)}")
     wanted = set(categories)
     return [shard for shard, category in named.items() if category in wanted]
 
