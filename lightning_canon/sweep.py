@@ -1047,7 +1047,7 @@ def _plot(path: Path, results: Sequence[dict[str, Any]], seeds: Sequence[int | N
     ax.set_xticks(x, names, rotation=30, ha="right", fontsize=8)
     ax.set_ylim(0, 1)
     ax.set_ylabel("Acc@30 (symmetry-aware, mapped)")
-    title = "Ablation study: single-image pose on the synthetic world"
+    title = "Single-image pose per row on the synthetic world"
     if several_seeds:
         title += f"\nmean \u00b1 std over seeds {', '.join(str(s) for s in seeds)}; x: worst seed"
     ax.set_title(title, fontsize=10)
@@ -1165,7 +1165,7 @@ def _summary_md(
         seed = settings.seeds[0]
         seeds = f"seed = {seed if seed is not None else _base_value(settings, 'seed_everything')}"
     head = [
-        "# Ablation study",
+        f"# Study: {settings.base.stem}",
         "",
         f"Base `{_display(settings.base)}`"
         + "".join(f" + `{_display(p)}`" for p in settings.overrides)
@@ -1319,9 +1319,10 @@ def _plot_scale(path: Path, lines: Sequence[dict[str, Any]]) -> None:
         ns = sorted({n for n, _ in points})
         means = [statistics.fmean(v for m, v in points if m == n) for n in ns]
         ax.plot(ns, means, marker="o", color=color, label=label)
-    ax.set_xscale("log")
+    # A linear axis: on a log axis neighbouring counts such as 20 and 22 share one label's width.
     ticks = sorted({ln["n_categories"] for ln in lines})
-    ax.set_xticks(ticks, [str(t) for t in ticks])
+    ax.set_xticks(ticks, [str(t) for t in ticks], fontsize=8)
+    ax.set_xlim(0, max(ticks) * 1.05)
     ax.set_ylim(0, 1)
     ax.set_xlabel("training categories")
     ax.set_ylabel("Acc@30 (symmetry-aware, mapped)")

@@ -193,9 +193,12 @@ def test_wandb_sweep_file_names_every_row_and_its_command_parses():
     fixed = [
         f"--{name}={spec['value']}" for name, spec in sweep["parameters"].items() if "value" in spec
     ]
-    args = [a for a in command[4:-1]] + [f"--config={values[-1]}", *fixed]
+    seeds = sweep["parameters"]["seed_everything"]["values"]
+    assert seeds == [0, 1, 2]  # every row at the seeds of the study's --seeds 0,1,2
+    args = [a for a in command[4:-1]] + [f"--config={values[-1]}", f"--seed_everything={seeds[-1]}"]
+    args += fixed
     cfg = _resolved(*[a.replace("configs/", f"{CONFIGS}/", 1) for a in args])
-    assert cfg["model"]["init_args"]["n_per_edge"] == 14
+    assert cfg["model"]["init_args"]["n_per_edge"] == 14 and cfg["seed_everything"] == 2
     assert cfg["trainer"]["logger"][0]["class_path"].endswith("WandbLogger")
 
 

@@ -1,9 +1,10 @@
 # The ablation study (docs/study.md) as a W&B sweep for GPU clusters: the same rows as
 #   python -m lightning_canon.sweep --base configs/study.yaml --grid configs/ablations/ --out results/study
 # one agent run per row: the study base, the one-GPU trainer preset, then the row's diff
-# (`${args}` expands to `--config=<diff>` and the fixed budget and seed). Row "full" stacks the
-# base onto itself, which changes nothing; mesh_n6 is the base's own mesh size, kept so the
-# mesh sweep reads as three runs in the W&B table.
+# (`${args}` expands to `--config=<diff>`, the seed and the fixed budget). The grid runs every
+# row at seeds 0, 1 and 2 (27 runs), as `--seeds 0,1,2` does. Row "full" stacks the base onto
+# itself, which changes nothing; mesh_n6 is the base's own mesh size, kept so the mesh sweep
+# reads as three runs in the W&B table.
 #   wandb sweep configs/sweeps/ablations.yaml      # prints the sweep id
 #   wandb agent <entity>/<project>/<sweep id>
 # The agent logs training and the in-training frame check (val/acc30, mapped, symmetry-aware).
@@ -28,8 +29,8 @@ parameters:
       - configs/study/mesh_n6.yaml       # cube, 6 points per edge, M = 152 (the base's size)
       - configs/study/mesh_n10.yaml      # M = 488
       - configs/study/mesh_n14.yaml      # M = 1016 (the paper's)
-  seed_everything:
-    value: 0
+  seed_everything:                       # every row at three seeds, as --seeds 0,1,2
+    values: [0, 1, 2]
   trainer.max_steps:
     value: 2000
 command:
