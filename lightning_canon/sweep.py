@@ -4,7 +4,7 @@ Usage::
 
     python -m lightning_canon.sweep --base configs/study.yaml --grid configs/ablations/ \
         --out results/study [--rows full,no_pca,...] [--max-steps N] [--seed S | --seeds 0,1,2] \
-        [--dry-run] [--resume]
+        [--jobs N] [--dry-run] [--resume]
 
 Rows (docs/study.md):
 
@@ -32,7 +32,9 @@ one subprocess::
         [--seed_everything S] [--trainer.max_steps N] \
         --trainer.default_root_dir RUN --trainer.logger '[CSVLogger in RUN/train]'
 
-whose resolved ``config.yaml`` is copied to ``RUN/config.yaml``. Its last checkpoint (a
+whose resolved ``config.yaml`` is copied to ``RUN/config.yaml``. ``--jobs N`` runs up to N of
+these subprocesses at once; the runs are evaluated in this process one after the other, in
+table order, while later trainings go on, so the outputs do not depend on N. Its last checkpoint (a
 fixed budget; no checkpoint is picked by a validation score) is evaluated with
 :func:`lightning_canon.eval.evaluation.evaluate` on held-out instances (``data.val_shards``, split
 ``val``) and on held-out categories (``data.heldout_shards``, split ``heldout``), with the
@@ -69,8 +71,10 @@ import signal
 import statistics
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -196,6 +200,7 @@ class SweepSettings:
         mapping_limit: training groups for the convention mapping, None for all.
         eval_batch_size: groups per evaluation batch.
         row_timeout: seconds before a training subprocess is stopped, None for no limit.
+        jobs: training subprocesses at once (the evaluations run one at a time, here).
         python: the interpreter that runs ``train.py``.
         train_script: the training entry point.
     """
@@ -209,6 +214,7 @@ class SweepSettings:
     mapping_limit: int | None = 160
     eval_batch_size: int = 8
     row_timeout: float | None = None
+    jobs: int = 1
     python: str = field(default_factory=lambda: sys.executable)
     train_script: Path = TRAIN_SCRIPT
 
@@ -445,6 +451,22 @@ def _prepare_data(settings: SweepSettings) -> float:
     return time.perf_counter() - start
 
 
+# Training subprocesses now running (several under --jobs), so an interrupted sweep stops all.
+_RUNNING: set[subprocess.Popen] = set()
+_RUNNING_LOCK = threading.Lock()
+
+
+def _stop_running() -> None:
+    """Stop every training subprocess still running (their process groups: workers too)."""
+    with _RUNNING_LOCK:
+        running = list(_RUNNING)
+    for proc in running:
+        try:
+            os.killpg(proc.pid, signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+
+
 def _train(row_dir: Path, settings: SweepSettings, cmd: list[str]) -> tuple[int | str, float]:
     """Run one training subprocess, logging to ``RUN/train.log``.
 
@@ -462,6 +484,8 @@ def _train(row_dir: Path, settings: SweepSettings, cmd: list[str]) -> tuple[int 
         proc = subprocess.Popen(
             cmd, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True
         )
+        with _RUNNING_LOCK:
+            _RUNNING.add(proc)
         try:
             code: int | str = proc.wait(timeout=settings.row_timeout)
         except subprocess.TimeoutExpired:
@@ -477,6 +501,9 @@ def _train(row_dir: Path, settings: SweepSettings, cmd: list[str]) -> tuple[int 
             os.killpg(proc.pid, signal.SIGTERM)
             proc.wait()
             raise
+        finally:
+            with _RUNNING_LOCK:
+                _RUNNING.discard(proc)
     return code, time.perf_counter() - start
 
 
@@ -605,8 +632,11 @@ def _same_run(recorded: list[str], cmd: list[str]) -> bool:
     return list(recorded[1:]) == list(cmd[1:])
 
 
-def _run_row(row: Row, seed: int | None, settings: SweepSettings, cmd: list[str]) -> dict[str, Any]:
-    """Train and evaluate one row at one seed; failures are caught and recorded, never raised."""
+def _train_run(
+    row: Row, seed: int | None, settings: SweepSettings, cmd: list[str]
+) -> dict[str, Any]:
+    """Train one row at one seed: its result so far, ``failed`` with the reason unless the
+    training finished (then :func:`_evaluate_run` completes it). Never raises on a failed run."""
     row_dir = run_dir(settings, row.name, seed)
     result: dict[str, Any] = {
         "row": row.name,
@@ -633,15 +663,26 @@ def _run_row(row: Row, seed: int | None, settings: SweepSettings, cmd: list[str]
         result["error"] = f"training wrote no config.yaml in {_display(saved.parent)}"
         return result
     shutil.copyfile(saved, row_dir / "config.yaml")
+    result["status"] = "trained"
+    return result
+
+
+def _evaluate_run(result: dict[str, Any], settings: SweepSettings) -> dict[str, Any]:
+    """Evaluate a trained run (:func:`_train_run`) in this process; a failure is recorded."""
+    if result["status"] != "trained":
+        return result
+    import warnings
+
+    import yaml
+
+    row_dir = run_dir(settings, result["row"], result["seed"])
+    config = yaml.safe_load((row_dir / "config.yaml").read_text())
+    result["status"] = "failed"
     start = time.perf_counter()
     try:
-        import warnings
-
-        import yaml
-
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            result["splits"] = _evaluate(row_dir, settings, yaml.safe_load(saved.read_text()))
+            result["splits"] = _evaluate(row_dir, settings, config)
     except Exception as exn:  # a failed row is recorded and the sweep goes on
         result["error"] = f"evaluation failed: {type(exn).__name__}: {' '.join(str(exn).split())}"
         return result
@@ -649,7 +690,7 @@ def _run_row(row: Row, seed: int | None, settings: SweepSettings, cmd: list[str]
         result["eval_wall_s"] = time.perf_counter() - start
     result["steps"] = result["splits"]["val"]["global_step"]
     result["frame_agree30"] = _last_logged(row_dir)
-    result["train_categories"] = training_categories(yaml.safe_load(saved.read_text()))
+    result["train_categories"] = training_categories(config)
     result["status"] = "ok"
     return result
 
@@ -735,58 +776,76 @@ def run_sweep(rows: Sequence[Row], settings: SweepSettings, resume: bool = False
     results: list[dict[str, Any]] = []
     durations: list[float] = []
     left = len(to_train)
-    for i, (row, seed) in enumerate(runs, start=1):
-        prefix = f"[{i}/{len(runs)}] {_label(settings, row.name, seed)}"
-        folder = run_dir(settings, row.name, seed)
-        if (row.name, seed) in done:
-            result = done[row.name, seed]
-            _say(f"{prefix}: skipped (--resume: finished earlier) | {_headline(result)}")
-        elif row.same_as is not None:
-            target = next(
-                (r for r in results if r["row"] == row.same_as and r.get("seed") == seed), None
-            )
-            if target is None or target["status"] != "ok":
-                result = {
-                    "row": row.name,
-                    "status": "failed",
-                    "same_as": row.same_as,
-                    "seed": seed,
-                    "error": f"its diff changes nothing and row {row.same_as!r} has no result",
-                    "command": commands[row.name, seed],
-                    "splits": {},
-                }
-                _say(f"{prefix}: FAILED: {result['error']}")
-            else:
-                result = _alias(row, seed, target, commands[row.name, seed], settings)
-                _say(f"{prefix}: same run as {row.same_as} (its diff changes nothing in the base)")
-            _write_json(_result_path(folder), result)
-        else:
-            _say(f"{prefix}: training ... ({_display(folder / 'train.log')})")
-            result = _run_row(row, seed, settings, commands[row.name, seed])
-            _write_json(_result_path(folder), result)
-            took = (result["train_wall_s"] or 0.0) + (result["eval_wall_s"] or 0.0)
-            durations.append(took)
-            left -= 1
-            eta = (
-                f"ETA {_fmt_duration(left * sum(durations) / len(durations))} ({left} run(s) left)"
-                if left
-                else "last run"
-            )
-            if result["status"] == "ok":
-                _say(
-                    f"{prefix}: done in {_fmt_duration(took)} (train "
-                    f"{_fmt_duration(result['train_wall_s'])}, {result['steps']} steps; eval "
-                    f"{_fmt_duration(result['eval_wall_s'])}) | {_headline(result)} | {eta}"
+    # Up to settings.jobs trainings at once, started in table order, in threads that wait on
+    # their subprocesses; each is evaluated here in table order, so the progress lines and
+    # tables read the same for any --jobs.
+    pool = ThreadPoolExecutor(max_workers=settings.jobs, thread_name_prefix="sweep-run")
+    pending: dict[tuple[str, int | None], Future] = {
+        (row.name, seed): pool.submit(_train_run, row, seed, settings, commands[row.name, seed])
+        for row, seed in to_train
+    }
+    try:
+        for i, (row, seed) in enumerate(runs, start=1):
+            prefix = f"[{i}/{len(runs)}] {_label(settings, row.name, seed)}"
+            folder = run_dir(settings, row.name, seed)
+            if (row.name, seed) in done:
+                result = done[row.name, seed]
+                _say(f"{prefix}: skipped (--resume: finished earlier) | {_headline(result)}")
+            elif row.same_as is not None:
+                target = next(
+                    (r for r in results if r["row"] == row.same_as and r.get("seed") == seed), None
                 )
+                if target is None or target["status"] != "ok":
+                    result = {
+                        "row": row.name,
+                        "status": "failed",
+                        "same_as": row.same_as,
+                        "seed": seed,
+                        "error": f"its diff changes nothing and row {row.same_as!r} has no result",
+                        "command": commands[row.name, seed],
+                        "splits": {},
+                    }
+                    _say(f"{prefix}: FAILED: {result['error']}")
+                else:
+                    result = _alias(row, seed, target, commands[row.name, seed], settings)
+                    why = "its diff changes nothing in the base"
+                    _say(f"{prefix}: same run as {row.same_as} ({why})")
+                _write_json(_result_path(folder), result)
             else:
-                _say(f"{prefix}: FAILED after {_fmt_duration(took)}: {result['error']} | {eta}")
-                if result.get("log_tail"):
-                    _say(result["log_tail"])
-        results.append(result)
-        # Tables after every run: an interrupted sweep still leaves what it measured.
-        write_outputs(
-            _order(results, rows), settings, time.perf_counter() - sweep_start, data_prep_s
-        )
+                _say(f"{prefix}: training ... ({_display(folder / 'train.log')})")
+                # Evaluated here, in the main thread, while the next trainings go on.
+                result = _evaluate_run(pending[row.name, seed].result(), settings)
+                _write_json(_result_path(folder), result)
+                took = (result["train_wall_s"] or 0.0) + (result["eval_wall_s"] or 0.0)
+                durations.append(took)
+                left -= 1
+                rounds = math.ceil(left / settings.jobs)  # runs left, settings.jobs at a time
+                eta = (
+                    f"ETA {_fmt_duration(rounds * sum(durations) / len(durations))} "
+                    f"({left} run(s) left)"
+                    if left
+                    else "last run"
+                )
+                if result["status"] == "ok":
+                    _say(
+                        f"{prefix}: done in {_fmt_duration(took)} (train "
+                        f"{_fmt_duration(result['train_wall_s'])}, {result['steps']} steps; eval "
+                        f"{_fmt_duration(result['eval_wall_s'])}) | {_headline(result)} | {eta}"
+                    )
+                else:
+                    _say(f"{prefix}: FAILED after {_fmt_duration(took)}: {result['error']} | {eta}")
+                    if result.get("log_tail"):
+                        _say(result["log_tail"])
+            results.append(result)
+            # Tables after every run: an interrupted sweep still leaves what it measured.
+            write_outputs(
+                _order(results, rows), settings, time.perf_counter() - sweep_start, data_prep_s
+            )
+    except BaseException:  # an interrupt or an error: no training goes on without the sweep
+        pool.shutdown(wait=False, cancel_futures=True)
+        _stop_running()
+        raise
+    pool.shutdown()
     total = time.perf_counter() - sweep_start
     failed = [_label(settings, r["row"], r.get("seed")) for r in results if r["status"] != "ok"]
     _say(
@@ -1544,6 +1603,13 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--row-timeout", type=float, default=None, help="stop a row's training after N seconds"
     )
+    parser.add_argument(
+        "--jobs",
+        type=_positive,
+        default=1,
+        help="training runs at once (1); each takes the cores one training uses, and the "
+        "evaluations run one at a time",
+    )
     parser.add_argument("--dry-run", action="store_true", help="list rows and commands only")
     parser.add_argument(
         "--resume",
@@ -1577,6 +1643,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         eval_limit=args.eval_limit,
         mapping_limit=args.mapping_limit,
         row_timeout=args.row_timeout,
+        jobs=args.jobs,
     )
     if args.dry_run:
         seeds = settings.seeds

@@ -13,8 +13,11 @@ import csv
 import io
 import json
 import os
+import signal
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -561,3 +564,95 @@ def test_one_seed_keeps_the_one_seed_layout_and_table(fake_runs, tmp_path, seed_
     assert len(records) == 6 and records[4]["row"] == "mesh_n6"
     settings = json.loads((out / "sweep.json").read_text())
     assert settings["seed"] == seed and settings["seeds"] == [seed]
+
+
+def test_jobs_run_trainings_at_once_and_write_what_one_job_writes(
+    fake_runs, tmp_path, capsys, monkeypatch
+):
+    """--jobs 2: two fake trainings overlap (each waits until the other has started), the
+    evaluations never do, and every output equals that of the sequential sweep."""
+    both_started = threading.Barrier(2, timeout=20)
+    lock, evaluating, overlapped = threading.Lock(), [0], []
+
+    def train(row_dir, settings, cmd):
+        if settings.jobs > 1 and FakeRuns._row_seed(cmd)[1] == 0:
+            both_started.wait()  # full and k1 at seed 0 train at the same time, or this times out
+        return fake_runs.train(row_dir, settings, cmd)
+
+    def evaluate(row_dir, settings, config):
+        with lock:
+            evaluating[0] += 1
+            overlapped.append(evaluating[0] > 1)
+        time.sleep(0.05)
+        with lock:
+            evaluating[0] -= 1
+        return fake_runs.evaluate(row_dir, settings, config)
+
+    monkeypatch.setattr(sweep, "_train", train)
+    monkeypatch.setattr(sweep, "_evaluate", evaluate)
+    outs = {jobs: tmp_path / f"jobs{jobs}" for jobs in ("1", "2")}
+    for jobs, out in outs.items():
+        assert _fake_sweep(out, "full,k1,mesh_n6", "--seeds", "0,1", "--jobs", jobs) == 0
+        log = capsys.readouterr().out
+        # Progress in table order, whichever training finished first.
+        done = [x.split(":")[0] for x in log.splitlines() if x.startswith("[") and "done" in x]
+        assert done == [
+            f"[{i}/6] {r} (seed {s})"
+            for i, r, s in ((1, "full", 0), (2, "k1", 0), (4, "full", 1), (5, "k1", 1))
+        ], log
+    assert len(overlapped) == 8 and not any(overlapped)
+
+    def same(jobs: str, name: str) -> object:  # measured times and the folder aside
+        text = (outs[jobs] / name).read_text().replace(str(outs[jobs]), "OUT")
+        if name.endswith(".csv"):
+            return [
+                {k: v for k, v in x.items() if "wall" not in k} for x in _csv(outs[jobs] / name)[1]
+            ]
+        return [x for x in text.splitlines() if "Wall time" not in x]
+
+    for name in ("table.csv", "study.json", "summary.md"):
+        assert same("1", name) == same("2", name), name
+    for row in ("full", "k1", "mesh_n6"):
+        for seed in (0, 1):
+            one, two = (
+                json.loads((outs[j] / row / f"seed{seed}" / "result.json").read_text())
+                for j in ("1", "2")
+            )
+            varies = ("command", "eval_wall_s")  # the output folder; a measured time
+            assert {k: v for k, v in one.items() if k not in varies} == {
+                k: v for k, v in two.items() if k not in varies
+            }
+
+
+def test_an_interrupted_sweep_stops_every_training_it_started(tmp_path, monkeypatch):
+    """Ctrl-C while two trainings run (--jobs 2): both process groups are stopped, the third
+    run never starts and no run is recorded."""
+    monkeypatch.chdir(REPO)
+    monkeypatch.setattr(sweep, "_prepare_data", lambda settings: 0.0)
+    started = []
+    real_popen = subprocess.Popen
+
+    def popen(cmd, **kwargs):  # a training that would not end on its own
+        proc = real_popen([sys.executable, "-c", "import time; time.sleep(600)"], **kwargs)
+        started.append(proc)
+        return proc
+
+    def say(message):  # the user presses Ctrl-C once both trainings run
+        if message.startswith("[1/3] full: training"):
+            deadline = time.monotonic() + 20
+            while len(started) < 2 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(sweep.subprocess, "Popen", popen)
+    monkeypatch.setattr(sweep, "_say", say)
+    out = tmp_path / "study"
+    rows = sweep.plan_rows(STUDY, CONFIGS / "ablations", None, [], ["full", "k1", "no_pca"])
+    with pytest.raises(KeyboardInterrupt):
+        sweep.run_sweep(rows, sweep.SweepSettings(base=STUDY, out=out, jobs=2))
+    assert len(started) == 2
+    for proc in started:
+        assert proc.wait(timeout=20) == -signal.SIGTERM
+    time.sleep(0.5)  # the pool's threads see their trainings end
+    assert len(started) == 2  # no_pca never started
+    assert not list(out.glob("*/result.json"))
