@@ -15,7 +15,7 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_steps: 2400
+  max_steps: 2000
   max_epochs: -1
   check_val_every_n_epoch: 1        # one epoch = data.epoch_groups / data.groups_per_batch steps
   num_sanity_val_steps: 0
@@ -122,7 +122,7 @@ data:
     num_points: 256
     num_workers: 1
     shuffle_buffer: 64
-    epoch_groups: 6400               # 800 steps per epoch: validation at 800, 1600, 2400
+    epoch_groups: 3200               # 400 steps per epoch: validation every 400 steps
     geometric_aug_start_step: 100000 # never within a CPU run (paper: 7500 of ~75k)
     photometric_aug: false           # off for the short CPU schedule (paper: always on)
     pca_alignment: true

@@ -14,7 +14,6 @@
 base: base.yaml
 
 trainer:
-  max_steps: 2000                    # the study's own budget (the demo trains for 2400)
   check_val_every_n_epoch: 4        # one epoch = 2000 / 8 = 250 steps: a frame check at 1000, 2000
   enable_progress_bar: false        # rows run as subprocesses logging to a file
   enable_model_summary: false
