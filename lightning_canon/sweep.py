@@ -1224,7 +1224,7 @@ def _summary_md(
         seed = settings.seeds[0]
         seeds = f"seed = {seed if seed is not None else _base_value(settings, 'seed_everything')}"
     head = [
-        f"# Study: {settings.base.stem}",
+        f"# Study results: {settings.base.name}",
         "",
         f"Base `{_display(settings.base)}`"
         + "".join(f" + `{_display(p)}`" for p in settings.overrides)
