@@ -8,6 +8,8 @@ base: base.yaml
 
 trainer:
   enable_model_summary: true
+  check_val_every_n_epoch: null     # validation every 1000 steps, not every epoch: each pass
+  val_check_interval: 1000          # costs about 30 s of the 10-minute budget
   logger:
     - class_path: lightning.pytorch.loggers.CSVLogger
       init_args:

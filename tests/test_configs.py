@@ -70,7 +70,7 @@ def test_base_parses_fully_resolved(base):
 # Key values of each run, pinned so that a change to the shared base shows in every run.
 PINNED = {
     "demo.yaml": {
-        "trainer": ("cpu", 1, "32-true", 2000, -1, 1, True, ["demo", "demo"], 10),
+        "trainer": ("cpu", 1, "32-true", 2000, -1, None, True, ["demo", "demo"], 10),
         "model": ("ConvBackbone", "batch", 32, 0, 6, 200, 4e-3, 20, True, "argmax"),
         "data": ("data/synthetic_demo/train-*.tar", 64, 256, 1, 3200, 100000, False, 160),
     },
