@@ -46,6 +46,10 @@ def _fit_overrides(root: Path) -> dict:
             "max_steps": 2,
             "enable_progress_bar": False,
             "enable_model_summary": False,
+            # Validation after every (2-step) epoch: the demo's 1000-step interval is past
+            # these shrunk runs.
+            "check_val_every_n_epoch": 1,
+            "val_check_interval": None,
             "logger": [
                 {
                     "class_path": "lightning.pytorch.loggers.CSVLogger",

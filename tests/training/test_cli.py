@@ -28,6 +28,10 @@ def _overrides(root: Path, name: str) -> dict:
             "log_every_n_steps": 1,
             "enable_progress_bar": False,
             "enable_model_summary": False,
+            # Validation after every (2-step) epoch: the demo's 1000-step interval is past
+            # these shrunk runs.
+            "check_val_every_n_epoch": 1,
+            "val_check_interval": None,
             "logger": [
                 {
                     "class_path": "lightning.pytorch.loggers.CSVLogger",
