@@ -32,14 +32,14 @@ one subprocess::
         [--seed_everything S] [--trainer.max_steps N] \
         --trainer.default_root_dir RUN --trainer.logger '[CSVLogger in RUN/train]'
 
-whose resolved ``config.yaml`` is copied to ``RUN/config.yaml``. ``--jobs N`` runs up to N of
-these subprocesses at once; the runs are evaluated in this process one after the other, in
-table order, while later trainings go on, so the outputs do not depend on N. Its last checkpoint (a
+whose resolved ``config.yaml`` is copied to ``RUN/config.yaml``. Its last checkpoint (a
 fixed budget; no checkpoint is picked by a validation score) is evaluated with
 :func:`lightning_canon.eval.evaluation.evaluate` on held-out instances (``data.val_shards``, split
 ``val``) and on held-out categories (``data.heldout_shards``, split ``heldout``), with the
 convention mapping fitted on training sequences (``data.mapping_shards``). The numbers are the
-headline protocol: ``mapped`` predictions, symmetry-aware error.
+headline protocol: ``mapped`` predictions, symmetry-aware error. ``--jobs N`` runs up to N
+training subprocesses at once; the runs are evaluated in this process one after the other, in
+table order, while later trainings go on, so the outputs do not depend on N.
 
 Outputs in ``--out``: ``table.csv`` (one line per row x split; with several seeds, one line per
 row x split x seed and the row's ``mean``, ``std`` and ``worst`` lines), ``table.png`` (grouped

@@ -603,11 +603,11 @@ def test_jobs_run_trainings_at_once_and_write_what_one_job_writes(
     assert len(overlapped) == 8 and not any(overlapped)
 
     def same(jobs: str, name: str) -> object:  # measured times and the folder aside
-        text = (outs[jobs] / name).read_text().replace(str(outs[jobs]), "OUT")
         if name.endswith(".csv"):
             return [
                 {k: v for k, v in x.items() if "wall" not in k} for x in _csv(outs[jobs] / name)[1]
             ]
+        text = (outs[jobs] / name).read_text().replace(str(outs[jobs]), "OUT")
         return [x for x in text.splitlines() if "Wall time" not in x]
 
     for name in ("table.csv", "study.json", "summary.md"):
