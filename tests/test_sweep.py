@@ -656,3 +656,15 @@ def test_an_interrupted_sweep_stops_every_training_it_started(tmp_path, monkeypa
     time.sleep(0.5)  # the pool's threads see their trainings end
     assert len(started) == 2  # no_pca never started
     assert not list(out.glob("*/result.json"))
+
+
+@pytest.mark.parametrize(
+    "value, message", [("0", "must be >= 1, got 0"), ("x", "expected a positive integer, got 'x'")]
+)
+def test_bad_jobs_are_one_line_and_exit_2(value, message, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(REPO)
+    out = tmp_path / "study"
+    assert _fake_sweep(out, "full", "--jobs", value, "--dry-run") == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "error: argument --jobs: " in err and message in err, err
+    assert not out.exists()
