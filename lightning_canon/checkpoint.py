@@ -82,6 +82,8 @@ class LoadedCheckpoint:
         global_step: the training step the checkpoint was written at (-1 if unknown).
         hyper_parameters: the stored hyperparameters as read (configs, not instances), enough
             to rebuild the module.
+        train_categories: the categories the run was restricted to (the datamodule's
+            ``train_categories``); None when it trained on every category of its shards.
     """
 
     module: Any
@@ -92,6 +94,7 @@ class LoadedCheckpoint:
     trusted: bool
     global_step: int
     hyper_parameters: dict = field(default_factory=dict)
+    train_categories: list[str] | None = None
 
     def eval_datamodule(
         self, shards: list[str], batch_size: int, limit: int | None, num_workers: int = 2
@@ -293,4 +296,13 @@ def load_checkpoint(
         trusted=needs_trust or bool(foreign),
         global_step=int(ckpt.get("global_step", -1)),
         hyper_parameters=dict(hparams),
+        train_categories=_train_categories(ckpt),
     )
+
+
+def _train_categories(checkpoint: dict[str, Any]) -> list[str] | None:
+    data = checkpoint.get(DATAMODULE_HPARAMS_KEY)
+    names = data.get("train_categories") if isinstance(data, dict) else None
+    if not isinstance(names, (list, tuple)) or not names:
+        return None
+    return [str(n) for n in names]

@@ -8,7 +8,9 @@ Usage::
 Each training sequence is aligned from its views as validation does, and its object axes are
 drawn on the sphere of the cube frame, one panel per category, with the number of modes
 (:mod:`lightning_canon.eval.frames`); a JSON of the per-category modes and agreement is written
-beside the PNG.
+beside the PNG. Categories the network was not trained on (``--heldout``, or those outside the
+checkpoint's ``train_categories``) are drawn last on grey panels, and their mean agreement is
+reported apart from the training categories'.
 
 Exit codes: 0 done; 2 bad input (missing checkpoint or shards, a bad or untrusted checkpoint,
 bad arguments); 1 an unexpected internal error. Errors print one line on stderr; ``--debug``
@@ -46,8 +48,17 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", required=True, help="output PNG (the JSON goes beside it)")
     parser.add_argument("--limit", type=int, help="at most N sequences")
     parser.add_argument("--batch-size", type=int, default=8, help="sequences per batch")
+    parser.add_argument(
+        "--heldout",
+        help="comma list of the categories the network was not trained on (default: those "
+        "outside the checkpoint's train_categories; none if it trained on every category)",
+    )
     add_checkpoint_arguments(parser)
     return parser
+
+
+def _names(text: str) -> list[str]:
+    return [name.strip() for name in text.split(",") if name.strip()]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -62,6 +73,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             batch_size=args.batch_size,
             device=args.device,
             trust_checkpoint=args.trust_checkpoint,
+            heldout=None if args.heldout is None else _names(args.heldout),
         )
         print_report(report)
         return EXIT_OK

@@ -39,6 +39,39 @@ def test_command_writes_the_picture_and_the_json(world, tmp_path, capsys):
     assert "mode(s)" in captured.out
 
 
+def test_categories_outside_the_runs_train_categories_are_marked_held_out(world, tmp_path, capsys):
+    import torch
+
+    ckpt, data = world
+    saved = torch.load(ckpt, map_location="cpu", weights_only=False)
+    out = tmp_path / "all.png"
+    assert frames.main(["--ckpt", str(ckpt), "--data", str(data), "--out", str(out)]) == EXIT_OK
+    everything = json.loads(out.with_suffix(".json").read_text())
+    names = sorted(everything["per_category"])
+    assert len(names) >= 2 and everything["heldout"] == []  # no train_categories: none held out
+    saved["datamodule_hyper_parameters"]["train_categories"] = names[:1]
+    restricted = tmp_path / "restricted.ckpt"
+    torch.save(saved, restricted)
+    out = tmp_path / "restricted.png"
+    capsys.readouterr()
+    assert frames.main(["--ckpt", str(restricted), "--data", str(data), "--out", str(out)]) == 0
+    report = json.loads(out.with_suffix(".json").read_text())
+    assert report["heldout"] == names[1:]
+    assert [report["per_category"][n]["heldout"] for n in names] == [False] + [True] * (
+        len(names) - 1
+    )
+    assert f"{names[1]} (held out)" in capsys.readouterr().out
+    # --heldout names them whatever the checkpoint says
+    out = tmp_path / "named.png"
+    argv = ["--ckpt", str(ckpt), "--data", str(data), "--out", str(out), "--heldout", names[0]]
+    assert frames.main(argv) == EXIT_OK
+    report = json.loads(out.with_suffix(".json").read_text())
+    assert report["heldout"] == names[:1]
+    means = report["mean_agreement"]
+    per = report["per_category"]
+    assert means["heldout"] == per[names[0]]["agreement"]
+
+
 def _one_line(err: str) -> str:
     lines = [line for line in err.splitlines() if line.strip()]
     assert len(lines) == 1 and "Traceback" not in err, err

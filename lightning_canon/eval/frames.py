@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -98,6 +98,7 @@ def category_frames(
     categories: Sequence[str],
     symmetry: Tensor | Sequence[int],
     threshold_deg: float = 30.0,
+    heldout: Collection[str] = (),
 ) -> dict[str, dict[str, Any]]:
     """Per category: its symmetry class, sequences, modes and frame agreement.
 
@@ -106,11 +107,12 @@ def category_frames(
         categories: N category names.
         symmetry: (N,) symmetry classes.
         threshold_deg: mode radius and agreement threshold.
+        heldout: the categories the network was not trained on.
 
     Returns:
         dict: ``<category>`` -> ``symmetry`` (int), ``sequences`` (int), ``num_modes`` (int),
         ``mode_sizes`` (list, largest first), ``agreement`` (float, or None with one sequence:
-        :func:`~lightning_canon.eval.metrics.frame_agreement`).
+        :func:`~lightning_canon.eval.metrics.frame_agreement`), ``heldout`` (bool).
     """
     sym = torch.as_tensor(symmetry, dtype=torch.long).reshape(-1)
     if frames.ndim != 3 or frames.shape[1:] != (3, 3):
@@ -130,8 +132,20 @@ def category_frames(
             "num_modes": len(modes.sizes),
             "mode_sizes": modes.sizes,
             "agreement": agreement.get(cat),
+            "heldout": cat in heldout,
         }
     return out
+
+
+def mean_agreement(summary: dict[str, dict[str, Any]]) -> dict[str, float | None]:
+    """Frame agreement averaged over the training and over the held-out categories of a
+    :func:`category_frames` summary (categories without an agreement left out; None when a
+    group has none)."""
+    groups: dict[str, list[float]] = {"training": [], "heldout": []}
+    for rec in summary.values():
+        if rec["agreement"] is not None:
+            groups["heldout" if rec.get("heldout") else "training"].append(rec["agreement"])
+    return {name: (sum(v) / len(v) if v else None) for name, v in groups.items()}
 
 
 def sphere_coordinates(directions: Tensor) -> tuple[Tensor, Tensor]:
@@ -163,7 +177,9 @@ def plot_frames(
     Each sequence contributes three points: the columns of its ``R_cube_obj``, i.e. its object
     x (red), y (green) and z (blue) axes in the cube frame, placed by
     :func:`sphere_coordinates`. The panel title gives the category, its symmetry class (with
-    the axes left free by it), the number of modes and the frame agreement.
+    the axes left free by it), the number of modes and the frame agreement; the panels of
+    held-out categories (``heldout`` in ``summary``) come last, say so and have a grey
+    background.
 
     Args:
         path: output PNG.
@@ -182,7 +198,7 @@ def plot_frames(
     import matplotlib.pyplot as plt
 
     summary = summary if summary is not None else category_frames(frames, categories, symmetry)
-    names = sorted(summary)
+    names = sorted(summary, key=lambda c: (bool(summary[c].get("heldout")), c))
     cols = min(4, max(1, len(names)))
     rows = math.ceil(len(names) / cols)
     fig = plt.figure(figsize=(4.2 * cols, 2.6 * rows + 0.6))
@@ -198,8 +214,11 @@ def plot_frames(
         rec = summary[cat]
         agree = "n/a" if rec["agreement"] is None else f"{rec['agreement']:.2f}"
         sym_text = _SYMMETRY_TEXT.get(rec["symmetry"], f"sym {rec['symmetry']}")
+        held = ", held out" if rec.get("heldout") else ""
+        if held:
+            ax.set_facecolor("0.9")
         ax.set_title(
-            f"{cat} ({sym_text})\n{rec['num_modes']} mode(s) of {rec['sequences']}, "
+            f"{cat} ({sym_text}{held})\n{rec['num_modes']} mode(s) of {rec['sequences']}, "
             f"agree30 {agree}",
             fontsize=9,
         )
@@ -274,11 +293,14 @@ def frames_report(
     device: str = "cpu",
     trust_checkpoint: bool = False,
     threshold_deg: float = 30.0,
+    heldout: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """Align the training sequences of ``data`` with ``ckpt``, draw them, count their modes.
 
     Writes ``out`` (the PNG of :func:`plot_frames`) and ``out`` with suffix ``.json`` (the
-    report returned).
+    report returned). The held-out categories are ``heldout`` when given, else those of
+    ``data`` outside the checkpoint's ``train_categories`` (none when the run trained on every
+    category of its shards).
 
     Args:
         ckpt: checkpoint path.
@@ -289,9 +311,11 @@ def frames_report(
         device: torch device.
         trust_checkpoint: allow checkpoints that need full unpickling.
         threshold_deg: mode radius and agreement threshold.
+        heldout: the categories the network was not trained on.
 
     Returns:
         dict: ``checkpoint``, ``global_step``, ``shards``, ``sequences``, ``threshold_deg``,
+        ``heldout`` (sorted names), ``mean_agreement`` (:func:`mean_agreement`),
         ``per_category`` (:func:`category_frames`), ``files``.
     """
     from lightning_canon.checkpoint import load_checkpoint
@@ -310,7 +334,12 @@ def frames_report(
     check_shards_safe(shards, "--data")
     checkpoint = load_checkpoint(ckpt, trust_checkpoint, device)
     got = collect_frames(checkpoint, shards, batch_size, limit)
-    summary = category_frames(got["frame"], got["category"], got["symmetry"], threshold_deg)
+    if heldout is None:
+        trained = checkpoint.train_categories
+        heldout = [] if trained is None else sorted(set(got["category"]) - set(trained))
+    summary = category_frames(
+        got["frame"], got["category"], got["symmetry"], threshold_deg, set(heldout)
+    )
     title = f"{Path(ckpt).name}, step {checkpoint.global_step}: {len(got['category'])} sequences"
     plot_frames(out, got["frame"], got["category"], got["symmetry"], summary, title)
     report = {
@@ -319,6 +348,8 @@ def frames_report(
         "shards": list(shards),
         "sequences": len(got["category"]),
         "threshold_deg": threshold_deg,
+        "heldout": sorted(heldout),
+        "mean_agreement": mean_agreement(summary),
         "per_category": summary,
         "files": {"png": str(out), "json": str(out.with_suffix(".json"))},
     }
@@ -333,9 +364,15 @@ def print_report(report: dict[str, Any], file: Any = None) -> None:
     print(f"{report['sequences']} sequences, step {report['global_step']}", file=file)
     for cat, rec in report["per_category"].items():
         agree = "n/a" if rec["agreement"] is None else f"{rec['agreement']:.3f}"
+        held = " (held out)" if rec.get("heldout") else ""
         print(
-            f"  {cat}: sym {rec['symmetry']}, {rec['sequences']} sequences, "
+            f"  {cat}{held}: sym {rec['symmetry']}, {rec['sequences']} sequences, "
             f"{rec['num_modes']} mode(s) {rec['mode_sizes']}, agree30 {agree}",
             file=file,
         )
+    means = report.get("mean_agreement", {})
+    for group in ("training", "heldout"):
+        if means.get(group) is not None:
+            name = "held-out" if group == "heldout" else group
+            print(f"  mean agree30 over the {name} categories: {means[group]:.3f}", file=file)
     print(f"  wrote {report['files']['png']} and {report['files']['json']}", file=file)

@@ -10,6 +10,7 @@ from PIL import Image
 from lightning_canon.eval.frames import (
     category_frames,
     frame_modes,
+    mean_agreement,
     plot_frames,
     sphere_coordinates,
 )
@@ -75,8 +76,27 @@ def test_category_frames_reports_modes_and_agreement():
         "num_modes": 1,
         "mode_sizes": [5],
         "agreement": 1.0,
+        "heldout": False,
     }
     assert summary["chair"]["mode_sizes"] == [3]
+
+
+def test_held_out_categories_are_marked_and_averaged_apart():
+    g = torch.Generator().manual_seed(5)
+    F = torch.cat(
+        [
+            _jittered(_random_rotation(g), 4, 3.0, g),  # mug: one mode
+            torch.stack([_random_rotation(g) for _ in range(4)]),  # van: scattered
+            _jittered(_random_rotation(g), 1, 3.0, g),  # jug: one sequence, no agreement
+        ]
+    )
+    cats = ["mug"] * 4 + ["van"] * 4 + ["jug"]
+    summary = category_frames(F, cats, [1] * 9, heldout={"van", "jug"})
+    assert [summary[c]["heldout"] for c in ("mug", "van", "jug")] == [False, True, True]
+    means = mean_agreement(summary)
+    assert means["training"] == 1.0
+    assert means["heldout"] == summary["van"]["agreement"] < 1.0  # jug has none to average
+    assert mean_agreement(category_frames(F[:4], cats[:4], [1] * 4))["heldout"] is None
 
 
 def test_sphere_coordinates_put_cube_y_at_the_pole_and_z_at_the_centre():
@@ -106,3 +126,7 @@ def test_plot_has_one_panel_per_category(tmp_path, monkeypatch):
     assert titles[0].startswith("bottle (sym 0: x, z free about y)")
     assert titles[1].startswith("car (sym 1)") and "mode(s) of 2" in titles[1]
     assert "quarter turns about y free" in titles[2]
+    summary = category_frames(F, cats, [0, 0, 1, 1, 4, 4], heldout={"car"})
+    plot_frames(tmp_path / "held.png", F, cats, [0, 0, 1, 1, 4, 4], summary)
+    assert panels[1][2].startswith("car (sym 1, held out)")  # held-out panels come last
+    assert "held out" not in panels[1][0] + panels[1][1]
