@@ -191,12 +191,6 @@ class MeshDecoder(nn.Module):
             raise ValueError(
                 f"expected vertices of shape ({self.num_vertices}, 3), got {tuple(vertices.shape)}"
             )
-        memory = self.input_proj(pixel_feats)
-        _, d, h, w = memory.shape
-        memory = memory.flatten(2).transpose(1, 2)  # (B, h*w, D)
-        memory_pos = sine_position_encoding_2d(h, w, d, device=memory.device, dtype=memory.dtype)
-        memory_pos = memory_pos[None]  # (1, h*w, D)
-        query_pos = self.vertex_pos(vertices.to(memory.dtype))[None]  # (1, M, D)
         # The initial queries do not depend on the image: the first layer's self-attention is
         # computed once on (1, M, D) and broadcast (exact, and 1/depth of its cost saved; in
         # training, that one residual dropout mask is then shared by the batch).
@@ -205,7 +199,15 @@ class MeshDecoder(nn.Module):
             # No layer to add the encoding to: the vertex features are the grounded queries
             # themselves, so that nearby vertices start with similar descriptors (a table of
             # independent embeddings learns each of the M classes on its own, far slower).
+            # The pixel features are not read at all.
+            query_pos = self.vertex_pos(vertices.to(pixel_feats.dtype))[None]  # (1, M, D)
             return self.norm(x + query_pos).expand(pixel_feats.shape[0], -1, -1)
+        memory = self.input_proj(pixel_feats)
+        _, d, h, w = memory.shape
+        memory = memory.flatten(2).transpose(1, 2)  # (B, h*w, D)
+        memory_pos = sine_position_encoding_2d(h, w, d, device=memory.device, dtype=memory.dtype)
+        memory_pos = memory_pos[None]  # (1, h*w, D)
+        query_pos = self.vertex_pos(vertices.to(memory.dtype))[None]  # (1, M, D)
         for layer in self.layers:
             x = layer(x, query_pos, memory, memory_pos)
         return self.norm(x)

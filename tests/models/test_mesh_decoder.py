@@ -53,3 +53,14 @@ def test_depth_zero_features_are_grounded_in_the_vertices():
     out.sum().backward()
     assert dec.vertex_pos[0].weight.grad is not None
     assert dec.query_embed.weight.grad is not None
+
+
+def test_depth_zero_does_not_read_the_pixel_features():
+    torch.manual_seed(0)
+    dec = MeshDecoder(3, dim=16, depth=0, pixel_dim=8)
+    calls = []
+    dec.input_proj.register_forward_hook(lambda *args: calls.append(1))
+    vertices = torch.randn(3, 3)
+    a = dec(torch.rand(2, 8, 4, 4), vertices)
+    b = dec(torch.rand(2, 8, 4, 4), vertices)
+    assert torch.equal(a, b) and not calls
