@@ -24,6 +24,7 @@ trainer:
   plugins:
     - class_path: lightning_canon.training.reliability.AtomicCheckpointIO  # never a truncated checkpoint
   callbacks:
+    - class_path: lightning_canon.training.CpuThreads  # a core per loader worker (CPU runs only)
     - class_path: lightning_canon.training.TemperatureSchedule  # tau: its defaults, the paper's
     - class_path: lightning_canon.training.AugmentationSchedule
     - class_path: lightning_canon.training.PnPValidation

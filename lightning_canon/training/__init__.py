@@ -4,6 +4,7 @@ from lightning_canon.training.alignment import AlignmentResult, SequenceAligner
 from lightning_canon.training.callbacks import (
     AugmentationSchedule,
     CorrespondenceImageLogger,
+    CpuThreads,
     PnPValidation,
     TemperatureSchedule,
 )
@@ -14,6 +15,7 @@ __all__ = [
     "AugmentationSchedule",
     "CanonModule",
     "CorrespondenceImageLogger",
+    "CpuThreads",
     "PnPValidation",
     "SequenceAligner",
     "TemperatureSchedule",

@@ -1,15 +1,18 @@
-"""Training callbacks: temperature and augmentation schedules, PnP validation, image logging."""
+"""Training callbacks: temperature and augmentation schedules, PnP validation, image logging,
+CPU threads."""
 
 from __future__ import annotations
 
 import math
 import os
+import platform
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 import torch
 from lightning.pytorch import Callback, LightningModule, Trainer
+from lightning.pytorch.accelerators import CPUAccelerator
 from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor
 
@@ -19,8 +22,11 @@ from lightning_canon.viz import draw_axes
 __all__ = [
     "AugmentationSchedule",
     "CorrespondenceImageLogger",
+    "CpuThreads",
     "PnPValidation",
     "TemperatureSchedule",
+    "cpu_has_bf16",
+    "emulated_bf16_warning",
     "temperature_at",
 ]
 
@@ -104,6 +110,83 @@ class TemperatureSchedule(Callback):
         self, trainer: Trainer, pl_module: LightningModule, batch: Any, batch_idx: int
     ) -> None:
         pl_module.set_tau(self.tau_at(trainer.global_step, self._total_steps(trainer)))
+
+
+class CpuThreads(Callback):
+    """Sets the intra-op threads of a CPU run so that its loader workers keep a core each.
+
+    PyTorch starts one intra-op thread per physical core. In a CPU run the training loader's
+    workers decode and crop on those same cores, and every parallel kernel then waits for the
+    thread that a worker has pushed off its core. With ``threads="auto"`` the run keeps
+    ``max(1, cores // processes - workers)`` threads (``cores``: those the process may run on;
+    ``processes``: the trainer's processes on this machine; ``workers``: the datamodule's
+    ``num_workers``), never more than PyTorch had. An ``OMP_NUM_THREADS`` in the environment
+    is the user's choice and is left alone; so is every run that is not on the CPU. The
+    previous count is restored when the run ends.
+
+    The thread count changes how reductions are split, hence the float rounding and, over a
+    long run, its numbers: a run is reproducible at the same count.
+
+    Args:
+        threads: ``"auto"`` (above) or a fixed count.
+    """
+
+    def __init__(self, threads: int | str = "auto") -> None:
+        if threads != "auto" and not (isinstance(threads, int) and threads >= 1):
+            raise ValueError(f"threads must be 'auto' or a positive integer, got {threads!r}")
+        self.threads = threads
+        self._before: int | None = None
+
+    def count(self, trainer: Trainer) -> int | None:
+        """The intra-op threads for ``trainer``'s run; None to leave PyTorch's count."""
+        if not isinstance(trainer.accelerator, CPUAccelerator):
+            return None
+        if self.threads != "auto":
+            return int(self.threads)
+        if os.environ.get("OMP_NUM_THREADS"):
+            return None
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+        processes = max(1, trainer.world_size // max(1, trainer.num_nodes))
+        workers = int(getattr(trainer.datamodule, "num_workers", 0) or 0)
+        return max(1, min(torch.get_num_threads(), (cores or 1) // processes - workers))
+
+    def setup(self, trainer: Trainer, pl_module: LightningModule, stage: str) -> None:
+        threads = self.count(trainer)
+        if threads is None or threads == torch.get_num_threads():
+            return
+        self._before = torch.get_num_threads()
+        torch.set_num_threads(threads)
+
+    def teardown(self, trainer: Trainer, pl_module: LightningModule, stage: str) -> None:
+        if self._before is not None:
+            torch.set_num_threads(self._before)
+            self._before = None
+
+
+def cpu_has_bf16() -> bool | None:
+    """Whether this x86 CPU has bf16 instructions (AVX512-BF16 or AMX); None elsewhere."""
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return None
+    checks = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    found = [getattr(torch.cpu, name, None) for name in checks]
+    if not any(found):
+        return None
+    return any(bool(check()) for check in found if check is not None)
+
+
+def emulated_bf16_warning(trainer: Trainer) -> str | None:
+    """Why a CPU run at ``bf16-mixed`` will be slow: an x86 CPU without bf16 instructions,
+    where bf16 convolutions and matmuls are emulated (several times slower than float32).
+    None when the run is not such a run."""
+    if not isinstance(trainer.accelerator, CPUAccelerator) or trainer.precision != "bf16-mixed":
+        return None
+    if cpu_has_bf16() is not False:
+        return None
+    return (
+        "precision bf16-mixed on a CPU without bf16 instructions (AVX512-BF16 or AMX): its "
+        "convolutions and matmuls are emulated and slower than float32; pass "
+        "--trainer.precision 32-true"
+    )
 
 
 class AugmentationSchedule(Callback):

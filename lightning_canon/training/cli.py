@@ -44,6 +44,7 @@ import yaml
 from jsonargparse import ActionConfigFile
 from lightning.pytorch import LightningDataModule
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
+from lightning.pytorch.utilities import rank_zero_warn
 
 from lightning_canon import allowlist
 from lightning_canon.config_files import (
@@ -53,6 +54,7 @@ from lightning_canon.config_files import (
     without_base_line,
 )
 from lightning_canon.host_memory import retain_freed_memory
+from lightning_canon.training.callbacks import emulated_bf16_warning
 from lightning_canon.training.module import CanonModule
 from lightning_canon.training.run_folder import claim_run_folder
 
@@ -199,6 +201,8 @@ class CanonCLI(LightningCLI):
         # Only a run writes: parsing alone (run=False) claims no folder.
         if self.subcommand is not None:
             claim_run_folder(self.trainer)
+            if message := emulated_bf16_warning(self.trainer):
+                rank_zero_warn(message)
 
 
 def main(args: Sequence[str] | None = None, run: bool = True) -> CanonCLI:
