@@ -31,7 +31,8 @@ trainer:
         save_dir: runs/paper
         project: lightning_canon
         name: paper
-  callbacks:                         # the base's ten, item by item: only the longer run's values
+  callbacks:                         # the base's eleven, item by item: only the longer run's values
+    - class_path: lightning_canon.training.CpuThreads    # GPU runs: leaves the threads alone
     - class_path: lightning_canon.training.TemperatureSchedule
     - class_path: lightning_canon.training.AugmentationSchedule
     - class_path: lightning_canon.training.PnPValidation

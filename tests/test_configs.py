@@ -70,7 +70,7 @@ def test_base_parses_fully_resolved(base):
 # Key values of each run, pinned so that a change to the shared base shows in every run.
 PINNED = {
     "demo.yaml": {
-        "trainer": ("cpu", 1, "32-true", 2000, -1, None, True, ["demo", "demo"], 10),
+        "trainer": ("cpu", 1, "bf16-mixed", 2800, -1, None, True, ["demo", "demo"], 11),
         "model": ("ConvBackbone", "batch", 32, 0, 6, 200, 4e-3, 20, True, "argmax"),
         "data": ("data/synthetic_demo/train-*.tar", 64, 256, 1, 3200, 100000, False, 160),
     },
@@ -80,7 +80,7 @@ PINNED = {
         "data": ("data/synthetic_study/train-*.tar", 64, 256, 1, 2000, 100000, False, 160),
     },
     "paper.yaml": {
-        "trainer": ("gpu", 4, "bf16-mixed", -1, 15, 1, None, ["paper", "paper"], 10),
+        "trainer": ("gpu", 4, "bf16-mixed", -1, 15, 1, None, ["paper", "paper"], 11),
         "model": ("DINOv3Backbone", "group", 512, 6, 14, 1000, 1e-4, 0, False, "argmax"),
         "data": ("/u/train-*.tar", 256, 1024, 8, 160000, 7500, True, None),
     },
@@ -130,8 +130,9 @@ def test_runs_are_diffs_over_the_base_and_resolve_as_pinned(run, monkeypatch):
     # Shared by every run, stated once in base.yaml; the temperature only by the schedule.
     for text in ((CONFIGS / "base.yaml").read_text(), (CONFIGS / run).read_text()):
         assert "\n    tau:" not in text and "values:" not in text
-    schedule = trainer["callbacks"][0]
-    assert schedule["class_path"].endswith("TemperatureSchedule")
+    (schedule,) = [
+        c for c in trainer["callbacks"] if c["class_path"].endswith("TemperatureSchedule")
+    ]
     assert schedule["init_args"]["values"] == [0.2, 0.17, 0.13, 0.1] and model["tau"] == 0.2
     assert trainer["gradient_clip_val"] == 1.0 and trainer["num_sanity_val_steps"] == 0
     assert model["mesh"] == "cube" and model["mask_other_weight"] == 0.1
