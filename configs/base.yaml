@@ -1,7 +1,8 @@
 # What every run shares: the method (loss weights, temperature schedule, per-sequence alignment,
 # cube mesh, AdamW with a cosine schedule), the callbacks and the trainer's safety nets, at the
-# CPU scale of the embedded synthetic world (docs/design.md section 12): the BatchNorm CNN with
-# the 32-channel neck, the cube with 6 points per edge (M = 6 n^2 - 12 n + 8 = 152 vertices,
+# CPU scale of the embedded synthetic world (docs/design.md section 12): 2800 steps at
+# bf16-mixed (on a CPU without bf16 instructions, AVX512-BF16 or AMX, bf16 is emulated and
+# slow: add --trainer.precision 32-true), the BatchNorm CNN with the 32-channel neck, the cube with 6 points per edge (M = 6 n^2 - 12 n + 8 = 152 vertices,
 # the network's vertex count follows the mesh), 64 px crops, 8 groups x 4 views.
 # The runs are small diffs over this file, each starting with the line `base: base.yaml`:
 #   demo.yaml    this world and schedule, logged to runs/demo
@@ -14,8 +15,8 @@ seed_everything: 0
 trainer:
   accelerator: cpu
   devices: 1
-  precision: 32-true
-  max_steps: 2000
+  precision: bf16-mixed             # bf16 convolutions and matmuls: ~1.8x faster network here
+  max_steps: 2800
   max_epochs: -1
   check_val_every_n_epoch: 1        # one epoch = data.epoch_groups / data.groups_per_batch steps
   num_sanity_val_steps: 0

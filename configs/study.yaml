@@ -5,8 +5,8 @@
 #
 # Budget: 8 distinct trainings (full, 5 ablations, mesh n=10 and n=14; mesh n=6 is this file's
 # own mesh, the "full" row) must fit in 90 minutes on 2 shared CPU cores. PER-ROW BUDGET:
-# max_steps 2000 (a fixed step count, not a wall-clock limit: rows with fewer views per step,
-# K=2 and K=1, finish sooner), then the last checkpoint is evaluated; no checkpoint is picked by
+# the base's max_steps 2800 (a fixed step count, not a wall-clock limit: rows with fewer views
+# per step, K=2 and K=1, finish sooner), then the last checkpoint is evaluated; no checkpoint is picked by
 # a validation score, which would tune on the split the study reports. The network, mesh and
 # world are those of configs/base.yaml, as in the demo (BatchNorm CNN, cube n=6 with M=152,
 # alignment from step 200, 1600 sequences x 8 views), in its own folder: generates
@@ -14,7 +14,7 @@
 base: base.yaml
 
 trainer:
-  check_val_every_n_epoch: 4        # one epoch = 2000 / 8 = 250 steps: a frame check at 1000, 2000
+  check_val_every_n_epoch: 4        # one epoch = 2800 / 8 = 350 steps: a frame check at 1400, 2800
   enable_progress_bar: false        # rows run as subprocesses logging to a file
   enable_model_summary: false
   plugins: null
@@ -24,7 +24,8 @@ trainer:
         save_dir: runs
         name: study
   callbacks:
-    - class_path: lightning_canon.training.TemperatureSchedule  # as in base.yaml
+    - class_path: lightning_canon.training.CpuThreads           # as in base.yaml
+    - class_path: lightning_canon.training.TemperatureSchedule
     - class_path: lightning_canon.training.AugmentationSchedule
     - class_path: lightning_canon.training.PnPValidation
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint    # last.ckpt: the evaluated one
@@ -41,7 +42,7 @@ data:
     mapping_shards: data/synthetic_study/train-*.tar     # convention mapping: training sequences
     heldout_shards: data/synthetic_study/heldout-*.tar   # held-out categories (truck, sofa)
     views_per_group: 4               # K; the K=2 and K=1 rows change it
-    epoch_groups: 2000
+    epoch_groups: 2800
     pca_alignment: true              # the no-PCA row turns it off
     max_eval_groups: 160             # the in-training frame check (20 sequences per category)
     synthetic:

@@ -6,7 +6,7 @@
 #   python -m lightning_canon.sweep --base configs/study_transfer.yaml --grid configs/scale/ \
 #       --out results/transfer --eval-limit 200 --mapping-limit 200
 #
-# PER-ROW BUDGET: max_steps 2000, as in study.yaml, whatever the number of categories; the last
+# PER-ROW BUDGET: max_steps 2800, as in study.yaml, whatever the number of categories; the last
 # checkpoint is evaluated. Generates data/synthetic_transfer/ once: 2700 sequences (100 per
 # category) x 8 views at 96 px; the training categories' train and val splits one category per
 # shard (train_categories picks files), held-out categories mixed. Measured: docs/study.md.

@@ -32,7 +32,7 @@ parameters:
   seed_everything:                       # every row at three seeds, as --seeds 0,1,2
     values: [0, 1, 2]
   trainer.max_steps:
-    value: 2000
+    value: 2800
 command:
   - ${env}
   - python
