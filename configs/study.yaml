@@ -14,7 +14,8 @@
 base: base.yaml
 
 trainer:
-  check_val_every_n_epoch: 4        # one epoch = 2800 / 8 = 350 steps: a frame check at 1400, 2800
+  check_val_every_n_epoch: 7        # the base's epochs of 400 steps: the frame check at 2800
+                                    # (same data stream as the demo: full at seed 0 is the demo)
   enable_progress_bar: false        # rows run as subprocesses logging to a file
   enable_model_summary: false
   plugins: null
@@ -42,7 +43,6 @@ data:
     mapping_shards: data/synthetic_study/train-*.tar     # convention mapping: training sequences
     heldout_shards: data/synthetic_study/heldout-*.tar   # held-out categories (truck, sofa)
     views_per_group: 4               # K; the K=2 and K=1 rows change it
-    epoch_groups: 2800
     pca_alignment: true              # the no-PCA row turns it off
     max_eval_groups: 160             # the in-training frame check (20 sequences per category)
     synthetic:

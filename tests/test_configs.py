@@ -75,9 +75,9 @@ PINNED = {
         "data": ("data/synthetic_demo/train-*.tar", 64, 256, 1, 3200, 100000, False, 160),
     },
     "study.yaml": {
-        "trainer": ("cpu", 1, "bf16-mixed", 2800, -1, 4, False, ["study"], 5),
+        "trainer": ("cpu", 1, "bf16-mixed", 2800, -1, 7, False, ["study"], 5),
         "model": ("ConvBackbone", "batch", 32, 0, 6, 200, 4e-3, 20, True, "argmax"),
-        "data": ("data/synthetic_study/train-*.tar", 64, 256, 1, 2800, 100000, False, 160),
+        "data": ("data/synthetic_study/train-*.tar", 64, 256, 1, 3200, 100000, False, 160),
     },
     "paper.yaml": {
         "trainer": ("gpu", 4, "bf16-mixed", -1, 15, 1, None, ["paper", "paper"], 11),
