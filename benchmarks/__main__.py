@@ -115,7 +115,7 @@ def run_all(
         vit_s_module,
     )
     from benchmarks.bench_loader import bench_loader
-    from benchmarks.bench_step import bench_matmul, bench_step, ensure_data, load_config
+    from benchmarks.bench_step import bench_matmul, bench_step, ensure_data, is_bf16, load_config
     from benchmarks.bench_wahba import bench_ransac_wahba
 
     sizes = PROFILES[profile or ("quick" if quick else "full")]
@@ -129,7 +129,8 @@ def run_all(
                                ("quick" if quick else "full"), "sections": {}}  # fmt: skip
     results["started"] = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
     size, repeats = sizes["matmul"]
-    _section(results, "matmul", lambda: bench_matmul(size, repeats))
+    dtype = torch.bfloat16 if is_bf16(config) else torch.float32  # the network's compute dtype
+    _section(results, "matmul", lambda: bench_matmul(size, repeats, dtype))
     step = _section(
         results,
         "step",
@@ -237,7 +238,8 @@ def format_table(results: dict[str, Any]) -> str:
     lines += [
         f"| beside-network share of the demo step | {r['overhead_share']['value']:.1%} "
         f"| {r['overhead_share']['target']} | {_pass(r['overhead_share']['pass'])} |",
-        f"| network FLOP/s / matmul FLOP/s | {r['network_vs_matmul']['value']:.1%} "
+        f"| network FLOP/s / {results['matmul'].get('dtype', 'float32')} matmul FLOP/s "
+        f"| {r['network_vs_matmul']['value']:.1%} "
         f"({step['network_gflops']:.1f} / {results['matmul']['matmul_cpu_gflops']:.1f} GFLOP/s)"
         f" | {r['network_vs_matmul']['target']} | {_pass(r['network_vs_matmul']['pass'])} |",
         f"| batched / per-sequence RANSAC Wahba | {r['ransac_speedup']['value']:.1f}x "
@@ -254,7 +256,8 @@ def format_table(results: dict[str, Any]) -> str:
         f"| {_pass(r['loader_cpu_bound_vs_consumption']['pass'])} |",
         "",
         f"Demo step (B={step['images'][0]} groups x K={step['images'][1]} views, "
-        f"{step['images'][3]} px, M={step['cos_logits'][1]}; CPU ms, median; data wait is wall "
+        f"{step['images'][3]} px, M={step['cos_logits'][1]}, {step.get('precision', '32-true')}; "
+        f"CPU ms, median; data wait is wall "
         f"time with {step['num_workers']} worker(s)):",
         "",
         "| part | ms | share |",

@@ -20,6 +20,9 @@ time however loaded the machine):
   runs with the demo's loader workers.
 
 ``full_step`` times ``compute_losses`` + backward as a whole, a check on the sum of the parts.
+
+The forward passes run at the config's precision as Lightning runs them: under CPU bf16
+autocast for ``trainer.precision: bf16-mixed`` (:func:`autocast_of`), backward passes outside it.
 """
 
 from __future__ import annotations
@@ -120,6 +123,17 @@ def build_datamodule(config: dict[str, Any], **overrides: Any):
     return dm
 
 
+def is_bf16(config: dict[str, Any]) -> bool:
+    """Whether the config trains at bf16 mixed precision."""
+    return str(config.get("trainer", {}).get("precision")) in ("bf16-mixed", "bf16")
+
+
+def autocast_of(config: dict[str, Any] | None) -> Callable[[], Any]:
+    """A factory of the autocast context the config's forward passes run in (none: disabled)."""
+    enabled = config is not None and is_bf16(config)
+    return functools.partial(torch.autocast, "cpu", dtype=torch.bfloat16, enabled=enabled)
+
+
 def median_cpu_ms(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
     """Median process CPU time of ``fn()`` in milliseconds, after ``warmup`` calls."""
     for _ in range(warmup):
@@ -132,11 +146,14 @@ def median_cpu_ms(fn: Callable[[], object], repeats: int, warmup: int = 1) -> fl
     return statistics.median(times)
 
 
-def bench_matmul(size: int = 2048, repeats: int = 3) -> dict[str, float]:
-    """Plain fp32 matrix-multiply FLOP/s of this machine at the current thread count.
+def bench_matmul(
+    size: int = 2048, repeats: int = 3, dtype: torch.dtype = torch.float32
+) -> dict[str, float]:
+    """Plain matrix-multiply FLOP/s of this machine at the current thread count.
 
     Args:
         size: side of the square matrices.
+        dtype: their dtype (the network's compute dtype: float32, or bfloat16 at bf16-mixed).
         repeats: timed products (median; CPU time divided by the thread count is not used:
             with one thread, process CPU time is the single-core time).
 
@@ -145,8 +162,8 @@ def bench_matmul(size: int = 2048, repeats: int = 3) -> dict[str, float]:
         thread), ``size``, ``threads``.
     """
     g = torch.Generator().manual_seed(0)
-    a = torch.randn(size, size, generator=g)
-    b = torch.randn(size, size, generator=g)
+    a = torch.randn(size, size, generator=g).to(dtype)
+    b = torch.randn(size, size, generator=g).to(dtype)
     a @ b
     wall, cpu = [], []
     for _ in range(repeats):
@@ -161,12 +178,17 @@ def bench_matmul(size: int = 2048, repeats: int = 3) -> dict[str, float]:
         "matmul_cpu_gflops": flops * threads / statistics.median(cpu) / 1e9,
         "size": size,
         "threads": threads,
+        "dtype": str(dtype).removeprefix("torch."),
     }
 
 
-def _network_pass(module, images: torch.Tensor) -> Callable[[], None]:
-    """Forward + backward of the network alone, with fixed upstream gradients."""
-    with torch.no_grad():
+def _network_pass(
+    module, images: torch.Tensor, autocast: Callable[[], Any] | None = None
+) -> Callable[[], None]:
+    """Forward (inside ``autocast()``) + backward of the network alone, with fixed upstream
+    gradients."""
+    autocast = autocast or autocast_of(None)
+    with torch.no_grad(), autocast():
         out = module(images)
     g = torch.Generator().manual_seed(0)
     grad_cos = torch.randn(out["cos_logits"].shape, generator=g) * 1e-3
@@ -174,21 +196,29 @@ def _network_pass(module, images: torch.Tensor) -> Callable[[], None]:
 
     def run() -> None:
         module.net.zero_grad(set_to_none=True)
-        out = module(images)
-        torch.autograd.backward([out["cos_logits"], out["mask_logits"]], [grad_cos, grad_mask])
+        with autocast():
+            out = module(images)
+        torch.autograd.backward(
+            [out["cos_logits"], out["mask_logits"]],
+            [grad_cos.to(out["cos_logits"].dtype), grad_mask.to(out["mask_logits"].dtype)],
+        )
 
     return run
 
 
-def count_network_flops(module, images: torch.Tensor) -> int:
+def count_network_flops(
+    module, images: torch.Tensor, autocast: Callable[[], Any] | None = None
+) -> int:
     """FLOPs of one network forward + backward (``FlopCounterMode``: matmuls, convs, attention)."""
-    run = _network_pass(module, images)
+    run = _network_pass(module, images, autocast)
     with FlopCounterMode(display=False) as counter:
         run()
     return int(counter.get_total_flops())
 
 
-def step_parts(module, batch: dict[str, Any]) -> dict[str, Callable[[], object]]:
+def step_parts(
+    module, batch: dict[str, Any], autocast: Callable[[], Any] | None = None
+) -> dict[str, Callable[[], object]]:
     """Callables for the pieces of ``CanonModule.compute_losses`` on one batch.
 
     Mirrors the module's step (docs/design.md sections 7-8): every callable runs one piece on
@@ -197,6 +227,7 @@ def step_parts(module, batch: dict[str, Any]) -> dict[str, Callable[[], object]]
     Args:
         module: a ``CanonModule`` in train mode.
         batch: a collated training batch (``lightning_canon.data.schema`` keys).
+        autocast: factory of the forward passes' autocast context (:func:`autocast_of`).
 
     Returns:
         dict of zero-argument callables: ``network``, ``alignment``, ``rasterize``,
@@ -208,10 +239,11 @@ def step_parts(module, batch: dict[str, Any]) -> dict[str, Callable[[], object]]
     from lightning_canon.losses import correspondence_loss, mask_loss, tempered_softmax
     from lightning_canon.training.alignment import aligned_cameras, valid_on_grid
 
+    autocast = autocast or autocast_of(None)
     images = batch[schema.BATCH_IMAGE]
     B, V, _, H, W = images.shape
     flat_images = images.flatten(0, 1)  # (B*V, 3, H, W)
-    with torch.no_grad():
+    with torch.no_grad(), autocast():
         out = module(flat_images)
     cos = out["cos_logits"]  # (B*V, M, h, w)
     M, h, w = cos.shape[1:]
@@ -270,10 +302,12 @@ def step_parts(module, batch: dict[str, Any]) -> dict[str, Callable[[], object]]
 
     def full_step():
         module.net.zero_grad(set_to_none=True)
-        module.compute_losses(batch)["loss"].backward()
+        with autocast():
+            loss = module.compute_losses(batch)["loss"]
+        loss.backward()
 
     return {
-        "network": _network_pass(module, flat_images),
+        "network": _network_pass(module, flat_images, autocast),
         "alignment": alignment,
         "rasterize": rasterize_both,
         "labels_loss": labels_loss,
@@ -296,7 +330,9 @@ def _optimizer_step(module) -> Callable[[], None]:
     return run
 
 
-def measure_data_wait(module, loader, steps: int, warmup: int = 2) -> dict[str, float]:
+def measure_data_wait(
+    module, loader, steps: int, warmup: int = 2, autocast: Callable[[], Any] | None = None
+) -> dict[str, float]:
     """Wall time blocked in ``next(loader)`` while full training steps run in between.
 
     Args:
@@ -304,11 +340,13 @@ def measure_data_wait(module, loader, steps: int, warmup: int = 2) -> dict[str, 
         loader: the training DataLoader (its workers run concurrently with the steps).
         steps: timed steps after ``warmup`` (worker start-up excluded).
         warmup: untimed steps first.
+        autocast: factory of the steps' autocast context (:func:`autocast_of`).
 
     Returns:
         ``data_wait_ms`` (median), ``data_wait_mean_ms``, ``loop_step_ms`` (median wall time of
         wait + step), ``steps``.
     """
+    autocast = autocast or autocast_of(None)
     iterator = iter(loader)
     waits, loops = [], []
     for i in range(warmup + steps):
@@ -316,7 +354,9 @@ def measure_data_wait(module, loader, steps: int, warmup: int = 2) -> dict[str, 
         batch = next(iterator)
         waited = time.perf_counter() - start
         module.net.zero_grad(set_to_none=True)
-        module.compute_losses(batch)["loss"].backward()
+        with autocast():
+            loss = module.compute_losses(batch)["loss"]
+        loss.backward()
         if i >= warmup:
             waits.append(1e3 * waited)
             loops.append(1e3 * (time.perf_counter() - start))
@@ -353,7 +393,7 @@ def bench_step(
         their sum), ``overhead_share`` (everything beside network and optimiser),
         ``network_flops``, ``network_gflops`` (achieved, from the network's CPU time and the
         thread count), ``groups_per_step``, ``consumption_groups_per_s``, ``full_step_ms``,
-        ``threads``, batch shapes.
+        ``threads``, ``precision``, batch shapes.
     """
     config = config or load_config()
     retain_freed_memory()  # as train.py runs the step
@@ -365,15 +405,18 @@ def bench_step(
         overrides["num_workers"] = num_workers
     dm = build_datamodule(config, **{**overrides, "num_workers": 0})
     batch = next(iter(dm.train_dataloader()))
-    parts = step_parts(module, batch)
+    autocast = autocast_of(config)
+    parts = step_parts(module, batch, autocast)
     ms = {name: median_cpu_ms(fn, repeats) for name, fn in parts.items()}
     ms["optimizer"] = median_cpu_ms(_optimizer_step(module), repeats)
     full_step_ms = ms.pop("full_step")
     flat_images = batch["image"].flatten(0, 1)
-    flops = count_network_flops(module, flat_images)
+    flops = count_network_flops(module, flat_images, autocast)
     if wait_steps > 0:
         loader_dm = build_datamodule(config, **overrides)
-        wait = measure_data_wait(module, loader_dm.train_dataloader(), wait_steps)
+        wait = measure_data_wait(
+            module, loader_dm.train_dataloader(), wait_steps, autocast=autocast
+        )
         ms["data_wait"] = wait["data_wait_ms"]
     else:
         wait = {}
@@ -397,6 +440,7 @@ def bench_step(
         "images": list(batch["image"].shape),
         "cos_logits": [int(flat_images.shape[0]), module.num_vertices],
         "threads": threads,
+        "precision": "bf16-mixed" if is_bf16(config) else "32-true",
         "data_wait": wait,
         "num_workers": overrides.get("num_workers", config["data"]["init_args"]["num_workers"]),
     }

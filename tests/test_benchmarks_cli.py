@@ -44,6 +44,8 @@ def test_run_all_tiny(tiny_shards, tmp_path):
     }  # fmt: skip
     assert abs(sum(step["share"].values()) - 1.0) < 1e-6
     assert step["network_flops"] > 0
+    # the demo trains at bf16-mixed: the step and the matmul peak are measured at bf16 too
+    assert step["precision"] == "bf16-mixed" and results["matmul"]["dtype"] == "bfloat16"
     for name in ("overhead_share", "network_vs_matmul", "ransac_speedup", "loader_vs_consumption"):
         assert results["ratios"][name]["value"] > 0
     assert [r["num_vertices"] for r in results["mesh_sweep"]] == [26, 56]
@@ -65,3 +67,17 @@ def test_paper_step_runs_tiny():
 
     r = bench_paper_step(vit="s", groups=1, views=2, image_size=64, n_per_edge=4, threads=1)
     assert r["images"] == 2 and r["wall_s"] > 0 and r["paper_batch_wall_s"] > r["wall_s"]
+
+
+def test_the_step_runs_at_the_configs_precision():
+    import torch
+
+    from benchmarks.bench_step import autocast_of
+
+    layer = torch.nn.Linear(4, 4)
+    x = torch.rand(2, 4)
+    for precision, dtype in (("bf16-mixed", torch.bfloat16), ("32-true", torch.float32)):
+        with autocast_of({"trainer": {"precision": precision}})():
+            assert layer(x).dtype == dtype
+    with autocast_of(None)():
+        assert layer(x).dtype == torch.float32
