@@ -176,7 +176,7 @@ def cpu_has_bf16() -> bool | None:
 
 def emulated_bf16_warning(trainer: Trainer) -> str | None:
     """Why a CPU run at ``bf16-mixed`` will be slow: an x86 CPU without bf16 instructions,
-    where bf16 convolutions and matmuls are emulated (several times slower than float32).
+    where bf16 convolutions and matmuls are emulated (slower than float32).
     None when the run is not such a run."""
     if not isinstance(trainer.accelerator, CPUAccelerator) or trainer.precision != "bf16-mixed":
         return None
