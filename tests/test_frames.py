@@ -87,6 +87,7 @@ def test_bad_inputs_give_one_line_and_exit_2(world, tmp_path, capsys):
         (["--ckpt", str(ckpt), "--data", str(data), "--limit", "0", *out], "--limit"),
         (["--ckpt", str(ckpt), "--data", str(data), "--out", str(tmp_path / "f.jpg")], ".png"),
         (["--data", str(data), *out], "--ckpt"),
+        (["--ckpt", str(ckpt), "--data", str(data), "--heldout", "unicorn", *out], "unicorn"),
     ]
     for argv, expected in cases:
         code = frames.main(argv)

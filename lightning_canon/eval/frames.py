@@ -337,6 +337,11 @@ def frames_report(
     if heldout is None:
         trained = checkpoint.train_categories
         heldout = [] if trained is None else sorted(set(got["category"]) - set(trained))
+    elif unknown := sorted(set(heldout) - set(got["category"])):
+        raise InputError(
+            f"--heldout names {', '.join(unknown)}, which the sequences read from --data do "
+            f"not hold (their categories: {', '.join(sorted(set(got['category'])))})"
+        )
     summary = category_frames(
         got["frame"], got["category"], got["symmetry"], threshold_deg, set(heldout)
     )
