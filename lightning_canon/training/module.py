@@ -22,9 +22,9 @@ from typing import Any, Protocol
 
 import torch
 from lightning.pytorch import LightningModule
-from lightning.pytorch.plugins.precision import MixedPrecision
+from lightning.pytorch.plugins.precision import MixedPrecision, Precision
 from lightning.pytorch.trainer.states import TrainerFn
-from lightning.pytorch.utilities import rank_zero_warn
+from lightning.pytorch.utilities import GradClipAlgorithmType, rank_zero_warn
 from torch import Tensor, nn
 
 from lightning_canon.data import schema
@@ -64,6 +64,11 @@ class NetForMesh(Protocol):
     """
 
     def __call__(self, *, num_vertices: int) -> nn.Module: ...  # noqa: D102
+
+
+def _loss_scaled(plugin: Precision) -> bool:
+    """Whether a precision plugin multiplies the loss by a scale (float16's ``GradScaler``)."""
+    return getattr(plugin, "scaler", None) is not None
 
 
 def cosine_lr_factor(step: int, total_steps: int, min_ratio: float, warmup_steps: int = 0) -> float:
@@ -116,11 +121,12 @@ class CanonModule(LightningModule):
         lora_lr: peak learning rate of the LoRA parameters.
         weight_decay: AdamW weight decay (none on norms, biases and embeddings).
         betas: AdamW betas.
-        fused_optimizer: PyTorch's fused AdamW (one kernel for all parameters: about half the
-            optimiser time of the CPU demo). Off by default: under mixed precision Lightning
-            refuses gradient clipping with a fused optimiser, so a trainer with both
-            (``precision: bf16-mixed`` and ``gradient_clip_val > 0``) gets the plain AdamW,
-            with a warning.
+        fused_optimizer: PyTorch's fused AdamW (one kernel for all parameters: about a fifth of
+            the plain AdamW's time in the CPU demo). Off by default. Gradient clipping works
+            with it in float32 and bf16 (:meth:`configure_gradient_clipping`); under float16
+            mixed precision the gradients carry the loss scale, Lightning refuses to clip them
+            in a fused optimiser, and a trainer with ``gradient_clip_val > 0`` gets the plain
+            AdamW, with a warning.
         warmup_steps: linear warm-up steps.
         tau: softmax temperature until a ``TemperatureSchedule`` sets it (before every
             training step, from the schedule's first value on): what validating or predicting
@@ -519,12 +525,33 @@ class CanonModule(LightningModule):
         return int(total)
 
     def _fused_refused(self) -> bool:
-        """Whether the trainer would refuse a fused optimiser (mixed precision + clipping)."""
+        """Whether the trainer would refuse a fused optimiser (a loss scale + clipping)."""
         trainer = self._trainer
         if trainer is None:
             return False
-        mixed = isinstance(trainer.precision_plugin, MixedPrecision)
-        return mixed and float(trainer.gradient_clip_val or 0.0) > 0.0
+        return _loss_scaled(trainer.precision_plugin) and float(trainer.gradient_clip_val or 0) > 0
+
+    def configure_gradient_clipping(
+        self,
+        optimizer: torch.optim.Optimizer,
+        gradient_clip_val: float | None = None,
+        gradient_clip_algorithm: str | None = None,
+    ) -> None:
+        """Lightning's clipping, for the fused AdamW under bf16 mixed precision too.
+
+        Lightning's mixed-precision plugin refuses to clip for an optimiser that unscales its
+        own gradients (the fused AdamW), since under float16 they still carry the loss scale.
+        bf16 has no loss scale: the gradients are the true ones, and they are clipped as
+        under full precision (``Precision.clip_gradients``: ``clip_grad_norm_`` or
+        ``clip_grad_value_`` over the optimiser's parameters, before its step).
+        """
+        plugin = self.trainer.precision_plugin
+        if isinstance(plugin, MixedPrecision) and not _loss_scaled(plugin):
+            if gradient_clip_val:
+                algorithm = GradClipAlgorithmType(gradient_clip_algorithm or "norm")
+                Precision.clip_gradients(plugin, optimizer, float(gradient_clip_val), algorithm)
+            return
+        super().configure_gradient_clipping(optimizer, gradient_clip_val, gradient_clip_algorithm)
 
     def make_optimizer(self, fused: bool | None = None) -> torch.optim.AdamW:
         """AdamW on three groups: decay / no_decay (norms, biases, embeddings) / LoRA.
@@ -556,7 +583,8 @@ class CanonModule(LightningModule):
         if fused and self._fused_refused():
             rank_zero_warn(
                 "fused_optimizer is ignored: Lightning refuses gradient clipping with a fused "
-                f"optimiser under precision={self.trainer.precision!r}; the plain AdamW is used"
+                f"optimiser under a loss scale (precision={self.trainer.precision!r}); the plain "
+                "AdamW is used"
             )
             fused = False
         optimizer = self.make_optimizer(fused)

@@ -162,8 +162,7 @@ def test_ddp_two_cpu_processes(tiny):
 
 
 def test_bf16_mixed_fit_through_the_entry_point(tiny):
-    # configs/demo.yaml asks for the fused AdamW and gradient clipping, which Lightning refuses
-    # together under mixed precision: the module falls back to the plain AdamW.
+    # configs/demo.yaml at bf16-mixed with gradient clipping, through the entry point.
     root, tiny_path = tiny
     logger = yaml.safe_dump(
         [

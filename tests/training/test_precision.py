@@ -14,6 +14,8 @@ import pytest
 import torch
 from lightning.pytorch import Trainer
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
+from lightning.pytorch.plugins.precision import MixedPrecision
+from torch import Tensor
 from training_helpers import fake_batch, tiny_net
 
 from lightning_canon.data import schema
@@ -79,7 +81,7 @@ def test_bf16_mixed_fit_validate_checkpoint_on_cpu(tmp_path, monkeypatch):
         devices=1,
         precision="bf16-mixed",
         max_steps=3,
-        gradient_clip_val=1.0,  # with fused_optimizer: Lightning's refusal is avoided
+        gradient_clip_val=1.0,  # with the fused AdamW: clipped by the module under bf16
         limit_val_batches=1,
         num_sanity_val_steps=0,
         logger=False,
@@ -93,7 +95,7 @@ def test_bf16_mixed_fit_validate_checkpoint_on_cpu(tmp_path, monkeypatch):
     assert trainer.global_step == 3 and len(losses.losses) == 3
     assert all(math.isfinite(x) for x in losses.losses), losses.losses
     assert all(math.isfinite(float(v)) for v in trainer.callback_metrics.values())
-    assert not trainer.optimizers[0].defaults.get("fused")  # the plain AdamW under bf16 + clip
+    assert trainer.optimizers[0].defaults.get("fused")  # bf16 + clipping keep the fused AdamW
     # The network really ran under bf16 autocast.
     assert losses_in and all(c["dtypes"] == [torch.bfloat16] for c in losses_in), losses_in
     # Training (3 steps) and validation (one batch of groups with truth) both aligned.
@@ -122,12 +124,79 @@ def test_bf16_mixed_fit_validate_checkpoint_on_cpu(tmp_path, monkeypatch):
     assert a["R"].dtype == torch.float32 and torch.isfinite(a["R"]).all()
 
 
-@pytest.mark.parametrize(("precision", "fused"), [("32-true", True), ("bf16-mixed", False)])
+@pytest.mark.parametrize(
+    ("precision", "fused"), [("32-true", True), ("bf16-mixed", True), ("16-mixed", False)]
+)
 def test_fused_optimizer_only_where_lightning_clips_it(precision, fused, tmp_path):
+    # float16 carries a loss scale, which a fused optimiser unscales inside its step: Lightning
+    # refuses to clip there, and the module falls back to the plain AdamW (with a warning).
+    # Lightning turns "16-mixed" on a CPU into bf16: float16's plugin (and GradScaler) is given.
     model = CanonModule(tiny_net(56), n_per_edge=4, fused_optimizer=True)
-    trainer = Trainer(accelerator="cpu", precision=precision, gradient_clip_val=1.0,
+    if precision == "16-mixed":
+        setting = {"plugins": [MixedPrecision("16-mixed", "cpu")]}
+    else:
+        setting = {"precision": precision}
+    trainer = Trainer(accelerator="cpu", **setting, gradient_clip_val=1.0,
                       max_steps=1, logger=False, enable_progress_bar=False,
                       enable_model_summary=False, enable_checkpointing=False,
                       default_root_dir=tmp_path)  # fmt: skip
     trainer.fit(model, _loader(_eval_batches(1, 0)))
     assert bool(trainer.optimizers[0].defaults.get("fused")) is fused
+
+
+class _GradNorms(Callback):
+    """The gradients' global norm before clipping, and norm and largest entry at the step."""
+
+    def __init__(self) -> None:
+        self.before: list[float] = []
+        self.at_step: list[float] = []
+        self.largest_at_step: list[float] = []
+
+    @staticmethod
+    def _grads(module) -> Tensor:
+        return torch.cat([p.grad.flatten() for p in module.parameters() if p.grad is not None])
+
+    def _norm(self, module) -> float:
+        return float(self._grads(module).norm())
+
+    def on_fit_start(self, trainer, pl_module) -> None:
+        optimizer = trainer.optimizers[0]
+        step = optimizer.step
+
+        def recorded(closure):
+            # Lightning's closure runs the step, its backward and the clipping.
+            def measured():
+                loss = closure()
+                self.at_step.append(self._norm(pl_module))
+                self.largest_at_step.append(float(self._grads(pl_module).abs().max()))
+                return loss
+
+            return step(measured)
+
+        optimizer.step = recorded
+
+    def on_before_optimizer_step(self, trainer, pl_module, optimizer) -> None:
+        self.before.append(self._norm(pl_module))
+
+
+@pytest.mark.parametrize("algorithm", ["norm", "value"])
+def test_the_fused_optimizer_steps_on_clipped_gradients_under_bf16(algorithm, tmp_path):
+    torch.manual_seed(0)
+    clip = 1e-3  # far below the gradients of an untrained network
+    model = CanonModule(tiny_net(56), n_per_edge=4, fused_optimizer=True)
+    norms = _GradNorms()
+    trainer = Trainer(accelerator="cpu", precision="bf16-mixed", gradient_clip_val=clip,
+                      gradient_clip_algorithm=algorithm, max_steps=2, logger=False,
+                      enable_progress_bar=False, enable_model_summary=False,
+                      enable_checkpointing=False, callbacks=[norms],
+                      default_root_dir=tmp_path)  # fmt: skip
+    trainer.fit(model, _loader(_eval_batches(2, 0)))
+    assert trainer.optimizers[0].defaults.get("fused")
+    assert len(norms.before) == len(norms.at_step) == 2
+    assert min(norms.before) > 10 * clip, norms.before
+    at_most = clip * (1 + 1e-5)  # float32 rounding of the clip value
+    if algorithm == "norm":
+        assert all(n <= at_most for n in norms.at_step), norms.at_step
+    else:  # every gradient entry within [-clip, clip]
+        assert all(m <= at_most for m in norms.largest_at_step), norms.largest_at_step
+        assert all(n > 10 * clip for n in norms.at_step), norms.at_step  # clipped entries only
