@@ -129,6 +129,7 @@ TABLE_COLUMNS = (
     "pnp_failure_rate",
     "num_images",
     "frame_agree30",
+    "frame_shared30",
     "train_wall_s",
     "eval_wall_s",
     "steps",
@@ -150,6 +151,7 @@ HIGHER_IS_BETTER = (
     "category_mean_acc30",
     "acc15",
     "frame_agree30",
+    "frame_shared30",
 )
 LOWER_IS_BETTER = ("median_deg", "pnp_failure_rate", "train_wall_s", "eval_wall_s")
 # Columns every seed shares (the same evaluation set, the same budget): stated, not averaged.
@@ -353,6 +355,26 @@ def run_dir(settings: SweepSettings, row: str, seed: int | None) -> Path:
     return settings.out / row / f"seed{seed}"
 
 
+def _stored_frame_shared(folder: Path) -> float | None:
+    """``frame_shared30`` from a run's stored evaluation report (its mapping's B matrices), for
+    reports written before they held it."""
+    import torch
+
+    from lightning_canon.eval.protocol import ConventionMappings, frame_shared, mapping_angles
+
+    try:
+        mapping = json.loads((folder / "eval" / "val" / "summary.json").read_text())["mapping"]
+    except (OSError, ValueError, KeyError):
+        return None
+    fitted = {c: v for c, v in mapping.get("categories", {}).items() if v.get("B") is not None}
+    if mapping.get("global_B") is None or not fitted:
+        return None
+    B = {c: torch.tensor(v["B"], dtype=torch.float64) for c, v in fitted.items()}
+    mappings = ConventionMappings(B, torch.tensor(mapping["global_B"], dtype=torch.float64))
+    classes = {c: int(v["symmetry_class"]) for c, v in fitted.items()}
+    return frame_shared(mapping_angles(mappings, classes), classes)
+
+
 def _train_dir(folder: Path) -> Path:
     return folder / "train" / "run"
 
@@ -529,6 +551,8 @@ def _split_metrics(report: dict[str, Any]) -> dict[str, Any]:
             c: {**v, **report["per_category"].get(c, {})} for c, v in res["per_category"].items()
         },
         "mapping_status": report["mapping"]["status"],
+        # across the training categories of the mapping set: the same on every split
+        "frame_shared30": report["mapping"].get("frame_shared30"),
         "warnings": report["warnings"],
         "global_step": report["global_step"],
     }
@@ -761,10 +785,13 @@ def run_sweep(rows: Sequence[Row], settings: SweepSettings, resume: bool = False
                 and prior.get("status") == "ok"
                 and _same_run(prior["command"], commands[row.name, seed])
             ):
-                if prior.get("frame_agree30") is None:  # results written before the column
-                    prior["frame_agree30"] = _last_logged(
-                        run_dir(settings, prior.get("same_as") or row.name, seed)
-                    )
+                # results written before these columns
+                source = run_dir(settings, prior.get("same_as") or row.name, seed)
+                if prior.get("frame_agree30") is None:
+                    prior["frame_agree30"] = _last_logged(source)
+                for metrics in prior["splits"].values():
+                    if "frame_shared30" not in metrics:
+                        metrics["frame_shared30"] = _stored_frame_shared(source)
                 done[row.name, seed] = prior
     to_train = [(r, s) for r, s in runs if (r.name, s) not in done and r.same_as is None]
     data_prep_s = 0.0
@@ -1146,14 +1173,15 @@ def _runs_md(results: Sequence[dict[str, Any]], with_seed: bool) -> list[str]:
     seed_head, seed_rule = ("seed | ", "---|") if with_seed else ("", "")
     lines = [
         f"| row | {seed_head}val Acc@30 | val asym. | val median | val Acc@15 | val PnP fail | "
-        "held-out cat. Acc@30 | held-out median | frame agreement | train time | steps |",
-        f"|---|{seed_rule}---|---|---|---|---|---|---|---|---|---|",
+        "held-out cat. Acc@30 | held-out median | frame agreement | frame shared | train time | "
+        "steps |",
+        f"|---|{seed_rule}---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         seed = f"{r.get('seed')} | " if with_seed else ""
         if r["status"] != "ok":
             lines.append(
-                f"| {r['row']} | {seed}failed: {r.get('error')} |  |  |  |  |  |  |  |  |  |"
+                f"| {r['row']} | {seed}failed: {r.get('error')} |  |  |  |  |  |  |  |  |  |  |"
             )
             continue
         v, h = r["splits"]["val"], r["splits"]["heldout"]
@@ -1162,7 +1190,8 @@ def _runs_md(results: Sequence[dict[str, Any]], with_seed: bool) -> list[str]:
             f"| {name} | {seed}{_pct(v['acc30'])} | {_pct(v['acc30_asymmetric'])} | "
             f"{_deg(v['median_deg'])} | {_pct(v['acc15'])} | {_pct(v['pnp_failure_rate'])} | "
             f"{_pct(h['acc30'])} | {_deg(h['median_deg'])} | {_pct(r.get('frame_agree30'))} | "
-            f"{_fmt_duration(r['train_wall_s'] or 0)} | {r.get('steps')} |"
+            f"{_pct(v.get('frame_shared30'))} | {_fmt_duration(r['train_wall_s'] or 0)} | "
+            f"{r.get('steps')} |"
         )
     return lines
 
@@ -1184,8 +1213,8 @@ def _stats_md(results: Sequence[dict[str, Any]]) -> list[str]:
 
     out = [
         "| row | seeds | val Acc@30 | val asym. | val median | held-out cat. Acc@30 | "
-        "held-out median | frame agreement | train time (mean) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "held-out median | frame agreement | frame shared | train time (mean) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in dict.fromkeys(r["row"] for r in results):
         runs = [r for r in results if r["row"] == row]
@@ -1196,7 +1225,7 @@ def _stats_md(results: Sequence[dict[str, Any]]) -> list[str]:
         same_as = next((r["same_as"] for r in runs if r.get("same_as")), None)
         name = row + (f" (= {same_as})" if same_as else "")
         if v.n == 0:
-            out.append(f"| {name} | 0/{len(runs)} | failed |  |  |  |  |  |  |")
+            out.append(f"| {name} | 0/{len(runs)} | failed |  |  |  |  |  |  |  |")
             continue
         cells = [
             f"{v.n}/{len(runs)}",
@@ -1206,6 +1235,7 @@ def _stats_md(results: Sequence[dict[str, Any]]) -> list[str]:
             cell(h, "acc30", True),
             cell(h, "median_deg", False),
             cell(v, "frame_agree30", True),
+            cell(v, "frame_shared30", True),
             _fmt_duration(v.mean["train_wall_s"] or 0),
         ]
         out.append(f"| {name} | {' | '.join(cells)} |")
@@ -1295,6 +1325,7 @@ def scale_lines(
                 "heldout_median_deg": _metric(result, "heldout", "median_deg"),
                 "val_acc30": _metric(result, "val", "acc30"),
                 "frame_agree30": result.get("frame_agree30"),
+                "frame_shared30": _metric(result, "val", "frame_shared30"),
                 "categories": " ".join(categories),
             }
         )
@@ -1405,8 +1436,8 @@ def _scale_md(scale: Sequence[dict[str, Any]], control: Sequence[dict[str, Any]]
             "categories).",
             "",
             "| row | training categories | runs | held-out cat. Acc@30 | held-out asym. | "
-            "val Acc@30 | frame agreement |",
-            "|---|---|---|---|---|---|---|",
+            "val Acc@30 | frame agreement | frame shared |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         for row in dict.fromkeys(ln["row"] for ln in scale):
             group = [ln for ln in scale if ln["row"] == row]
@@ -1418,7 +1449,8 @@ def _scale_md(scale: Sequence[dict[str, Any]], control: Sequence[dict[str, Any]]
             out.append(
                 f"| {row} | {group[0]['n_categories']} | {len(group)} | "
                 f"{_pct(mean('heldout_acc30'))} | {_pct(mean('heldout_acc30_asymmetric'))} | "
-                f"{_pct(mean('val_acc30'))} | {_pct(mean('frame_agree30'))} |"
+                f"{_pct(mean('val_acc30'))} | {_pct(mean('frame_agree30'))} | "
+                f"{_pct(mean('frame_shared30'))} |"
             )
         out += ["", "![held-out accuracy against training categories](scale.png)"]
     if control:
@@ -1454,6 +1486,7 @@ SCALE_COLUMNS = (
     "heldout_median_deg",
     "val_acc30",
     "frame_agree30",
+    "frame_shared30",
     "categories",
 )
 CONTROL_COLUMNS = (

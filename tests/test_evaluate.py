@@ -20,6 +20,7 @@ import inference_helpers  # noqa: E402
 
 from lightning_canon import evaluate as ev  # noqa: E402
 from lightning_canon.eval import evaluation  # noqa: E402
+from lightning_canon.eval.metrics import rotation_error_deg  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SUMMARY_COLUMNS = [
@@ -156,6 +157,14 @@ def test_mapping_path_recovers_planted_conventions(world, tmp_path, monkeypatch)
         assert report["per_category"][cat]["pnp_failure_rate"] == pytest.approx(failure)
         fitted = torch.tensor(report["mapping"]["categories"][cat]["B"])
         assert torch.allclose(fitted.double(), B[cat], atol=1e-6)
+    # Each category's angle to the pooled mapping, and the share within 30 deg of it: the two
+    # planted frames are 145 deg apart, so at most one of them is near the pooled one.
+    pooled = torch.tensor(report["mapping"]["global_B"], dtype=torch.float64)
+    angles = {c: report["mapping"]["categories"][c]["angle_to_global_deg"] for c in B}
+    for cat in B:
+        assert angles[cat] == pytest.approx(float(rotation_error_deg(pooled, B[cat])), abs=1e-3)
+    assert report["mapping"]["frame_shared30"] == sum(a <= 30 for a in angles.values()) / 2
+    assert report["mapping"]["frame_shared30"] <= 0.5
     # unmapped: car is off by 40 deg; the oracle can only fix the cube-rotation convention
     assert report["results"]["unmapped"]["raw"]["per_category"]["car"]["median_deg"] > 30
     assert report["results"]["oracle"]["raw"]["per_category"]["mug"]["median_deg"] < 1e-3

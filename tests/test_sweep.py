@@ -167,6 +167,9 @@ def test_tiny_sweep_writes_table_plot_configs_resumes_and_survives_a_failure(tmp
         assert 0.0 <= float(line["acc30"]) <= 1.0 and 0.0 <= float(line["acc15"]) <= 1.0
         assert float(line["median_deg"]) >= 0 and 0 <= float(line["pnp_failure_rate"]) <= 1
         assert int(line["steps"]) == 3 and float(line["train_wall_s"]) > 0
+        report = json.loads((out / line["row"] / "eval" / "val" / "summary.json").read_text())
+        shared = report["mapping"]["frame_shared30"]
+        assert line["frame_shared30"] == ("" if shared is None else str(shared))
     assert (out / "table.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "| no_alignment |" in (out / "summary.md").read_text()
     saved = yaml.safe_load((out / "no_alignment" / "config.yaml").read_text())
@@ -537,6 +540,37 @@ def test_several_seeds_write_per_seed_and_aggregate_lines_summary_plot_and_study
     assert [(r["row"], r["seed"]) for r in settings["rows"]] == [
         (row, seed) for row in ("full", "k1") for seed in (0, 1, 2)
     ]
+
+
+def test_resume_fills_frame_shared_from_the_stored_mapping_of_runs_evaluated_before_it(
+    fake_runs, tmp_path
+):
+    out = tmp_path / "study"
+    assert _fake_sweep(out, "full,k1", "--seed", "0") == 0
+    _, lines = _csv(out / "table.csv")
+    assert {ln["frame_shared30"] for ln in lines} == {""}  # the fake reports have no mapping
+    # The stored reports' mappings: car on the pooled frame, chair 90 deg off it, the table
+    # (4-fold) a quarter turn off it, i.e. on it.
+    quarter = [[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]  # 90 deg about x
+    turn = [[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]  # 90 deg about y
+    eye = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+    mapping = {
+        "global_B": eye,
+        "categories": {
+            "car": {"B": eye, "symmetry_class": 1},
+            "chair": {"B": quarter, "symmetry_class": 1},
+            "table": {"B": turn, "symmetry_class": 4},
+        },
+    }
+    for row in ("full", "k1"):
+        report = out / row / "eval" / "val" / "summary.json"
+        report.parent.mkdir(parents=True)
+        report.write_text(json.dumps({"mapping": mapping}))
+    assert _fake_sweep(out, "full,k1", "--seed", "0", "--resume") == 0
+    assert fake_runs.trained == [("full", 0), ("k1", 0)]  # nothing trained again
+    _, lines = _csv(out / "table.csv")
+    assert [float(ln["frame_shared30"]) for ln in lines] == [0.5] * 4
+    assert "| 50.0% |" in (out / "summary.md").read_text()
 
 
 @pytest.mark.parametrize("seed_args", [["--seed", "4"], ["--seeds", "4"], []])

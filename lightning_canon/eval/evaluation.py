@@ -335,8 +335,11 @@ def collect_predictions(
 
 # ----------------------------------------------------------------------------------- metrics
 def _mapping_info(mp: dict[str, Any], mappings: Any, inlier_deg: float) -> dict[str, Any]:
-    """The report's ``mapping`` entry: status, counts and each category's fitted B."""
+    """The report's ``mapping`` entry: status, counts, each category's fitted B and its angle to
+    the pooled one, and ``frame_shared30`` (:func:`~lightning_canon.eval.protocol.frame_shared`)."""
     from collections import Counter
+
+    from lightning_canon.eval.protocol import frame_shared, mapping_angles
 
     ok = mp["ok"]
     info: dict[str, Any] = {
@@ -346,22 +349,27 @@ def _mapping_info(mp: dict[str, Any], mappings: Any, inlier_deg: float) -> dict[
         "inlier_deg": inlier_deg,
         "categories": {},
         "global_B": None if mappings.global_B is None else mappings.global_B.tolist(),
+        "frame_shared30": None,
     }
     if not bool(ok.any()):
         info["status"] = "failed: PnP failed on every mapping image; identity used"
         return info
     rows = list(zip(mp["category"], mp["symmetry"].tolist(), ok.tolist(), strict=True))
-    for name in sorted(set(mp["category"])):
-        counts = Counter(s for c, s, _ in rows if c == name)
+    counts = {c: Counter(s for name, s, _ in rows if name == c) for c in set(mp["category"])}
+    # the most frequent class; symmetry_counts has each sample's class
+    classes = {c: n.most_common(1)[0][0] for c, n in counts.items()}
+    angles = mapping_angles(mappings, classes)
+    for name in sorted(counts):
         B = mappings.per_category.get(name)
         info["categories"][name] = {
             "B": None if B is None else B.tolist(),
-            # the most frequent class; symmetry_counts has each sample's class
-            "symmetry_class": counts.most_common(1)[0][0],
-            "symmetry_counts": {str(s): counts[s] for s in sorted(counts)},
-            "num_images": sum(counts.values()),
+            "angle_to_global_deg": angles.get(name),
+            "symmetry_class": classes[name],
+            "symmetry_counts": {str(s): counts[name][s] for s in sorted(counts[name])},
+            "num_images": sum(counts[name].values()),
             "num_ok": sum(1 for c, _, o in rows if c == name and o),
         }
+    info["frame_shared30"] = frame_shared(angles, classes, 30.0)
     return info
 
 

@@ -56,7 +56,9 @@ __all__ = [
     "PosePredictions",
     "Scores",
     "fit_mappings",
+    "frame_shared",
     "map_predictions",
+    "mapping_angles",
     "mapping_sources",
     "oracle_mappings",
     "pose_errors",
@@ -149,6 +151,39 @@ def fit_mappings(preds: PosePredictions, inlier_deg: float = 30.0) -> Convention
         R_pred, R_gt = preds.R_pred[asym], preds.R_gt[asym]
         global_B = convention_mapping(R_pred, R_gt, 1, inlier_deg=inlier_deg)
     return ConventionMappings(per_category, global_B)
+
+
+def mapping_angles(mappings: ConventionMappings, classes: Mapping[str, int]) -> dict[str, float]:
+    """Category -> angle in degrees between its own mapping ``B_c`` and the pooled ``global_B``.
+
+    Where one frame is shared by all categories, every ``B_c`` is the pooled mapping (the one
+    that maps categories the mapping set lacks, such as held-out ones) and the angles are near
+    0; a category whose frame is its own sits apart. Symmetry-aware with the category's class
+    (:func:`~lightning_canon.eval.metrics.symmetric_rotation_error_deg`: ``B_c R_y`` is as good
+    as ``B_c`` for an object symmetric about up). Empty without a pooled mapping.
+    """
+    if mappings.global_B is None or not mappings.per_category:
+        return {}
+    names = sorted(mappings.per_category)
+    B = torch.stack([mappings.per_category[c].double() for c in names])
+    pooled = mappings.global_B.double().expand_as(B)
+    symmetry = torch.tensor([int(classes[c]) for c in names])
+    return dict(zip(names, symmetric_rotation_error_deg(pooled, B, symmetry).tolist(), strict=True))
+
+
+def frame_shared(
+    angles: Mapping[str, float], classes: Mapping[str, int], threshold_deg: float = 30.0
+) -> float | None:
+    """Fraction of the asymmetric categories whose mapping is within ``threshold_deg`` of the
+    pooled one (:func:`mapping_angles`): how far the learned frame is shared across categories.
+
+    Over the asymmetric (class 1) categories, the ones the pooled mapping is fitted on and whose
+    pose is unique; None when there is none.
+    """
+    asymmetric = [a for c, a in angles.items() if int(classes[c]) == 1]
+    if not asymmetric:
+        return None
+    return sum(a <= threshold_deg for a in asymmetric) / len(asymmetric)
 
 
 def mapping_sources(categories: Sequence[str], mappings: ConventionMappings) -> dict[str, str]:

@@ -13,6 +13,8 @@ from lightning_canon.eval.protocol import (
     GatheredRows,
     PosePredictions,
     fit_mappings,
+    frame_shared,
+    mapping_angles,
     mapping_sources,
     score,
 )
@@ -67,6 +69,27 @@ def test_categories_without_a_mapping_use_the_global_one():
         "unmapped",
         "oracle",
     }
+
+
+def test_mapping_angles_are_symmetry_aware_and_frame_shared_counts_asymmetric_categories():
+    pooled = random_rotation(1, generator=torch.Generator().manual_seed(3), dtype=torch.float64)[0]
+    per_category = {
+        "car": pooled @ rotation_y(_deg(10.0)),  # asymmetric, 10 deg off
+        "chair": pooled @ rotation_x(_deg(90.0)),  # asymmetric, its own frame
+        "mug": pooled @ rotation_y(_deg(-29.0)),  # asymmetric, just within 30 deg
+        "table": pooled @ rotation_y(_deg(90.0)),  # 4-fold about up: the same frame
+        "bench": pooled @ rotation_y(_deg(200.0)),  # 2-fold: 20 deg from a half turn
+        "bottle": pooled @ rotation_y(_deg(77.0)) @ rotation_x(_deg(5.0)),  # continuous
+    }
+    classes = {"car": 1, "chair": 1, "mug": 1, "table": 4, "bench": 2, "bottle": 0}
+    angles = mapping_angles(ConventionMappings(per_category, pooled), classes)
+    expected = {"car": 10.0, "chair": 90.0, "mug": 29.0, "table": 0.0, "bench": 20.0, "bottle": 5.0}
+    assert angles == pytest.approx(expected, abs=1e-6)
+    # Over the three asymmetric categories: car and mug share the pooled frame, chair does not.
+    assert frame_shared(angles, classes) == pytest.approx(2 / 3)
+    assert frame_shared(angles, classes, threshold_deg=5.0) == 0.0
+    assert frame_shared({"table": 0.0}, {"table": 4}) is None  # no asymmetric category
+    assert mapping_angles(ConventionMappings(per_category, None), classes) == {}
 
 
 def test_gathered_rows_keep_each_field_and_name_in_order():
