@@ -128,6 +128,12 @@ def _print_summary(report: dict[str, Any]) -> None:
                 f"{fmt(o['acc15'])}, Acc@30 {fmt(o['acc30'])} | category mean Acc@30 "
                 f"{fmt(c['acc30'])}"
             )
+    shared = (report.get("mapping") or {}).get("frame_shared30")
+    if shared is not None:
+        print(
+            f"  frame shared across categories: {shared:.3f} of the asymmetric mapping "
+            "categories within 30 deg of the pooled mapping"
+        )
     if "files" in report:
         print(f"  wrote {report['files']['summary_json']}")
 

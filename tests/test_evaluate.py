@@ -133,7 +133,7 @@ def _planted(n_per_category: int, B: dict, seed: int) -> dict:
     }
 
 
-def test_mapping_path_recovers_planted_conventions(world, tmp_path, monkeypatch):
+def test_mapping_path_recovers_planted_conventions(world, tmp_path, monkeypatch, capsys):
     """--mapping-from: B_c fitted on the mapping set and applied to the test predictions."""
     from lightning_canon.geometry.rotations import rotation_y
 
@@ -165,6 +165,9 @@ def test_mapping_path_recovers_planted_conventions(world, tmp_path, monkeypatch)
         assert angles[cat] == pytest.approx(float(rotation_error_deg(pooled, B[cat])), abs=1e-3)
     assert report["mapping"]["frame_shared30"] == sum(a <= 30 for a in angles.values()) / 2
     assert report["mapping"]["frame_shared30"] <= 0.5
+    ev._print_summary(report)
+    shared = report["mapping"]["frame_shared30"]
+    assert f"frame shared across categories: {shared:.3f}" in capsys.readouterr().out
     # unmapped: car is off by 40 deg; the oracle can only fix the cube-rotation convention
     assert report["results"]["unmapped"]["raw"]["per_category"]["car"]["median_deg"] > 30
     assert report["results"]["oracle"]["raw"]["per_category"]["mug"]["median_deg"] < 1e-3
