@@ -15,8 +15,8 @@ the same appearance cue wherever it appears (dark tyres; light front windscreens
 glass, dark rear windows; yellow-white headlights and red tail lights; dark grilles; seats
 whose cushions are lighter than their frames and sit towards the front; backrests behind the
 seat; armrests; legs, rails and aprons; handles, spouts, lids with knobs, necks; wings, tail
-fins and rotors; a white-and-red logo on the front), so appearance tells front from back even
-where the silhouette does not, and a new category made of known parts looks familiar.
+fins and rotors; the mug's white-and-red logo on its front), so appearance tells front from
+back even where the silhouette does not, and a new category made of known parts looks familiar.
 Symmetric categories are symmetric in shape *and* colour: continuous about the up axis (up to
 the 32-fold tessellation: ``bottle``, ``can``, ``lamp``, ``vase``), under ``R_y(180 deg)``
 (``bench``, ``coffee_table``, ``pail``) and under ``R_y(90 deg)`` (``table``, ``drone``,
@@ -159,8 +159,6 @@ _GRILLE = (0.12, 0.12, 0.13)
 _CHASSIS = (0.2, 0.2, 0.22)
 _METAL = (0.55, 0.56, 0.6)
 _SIGN = (0.98, 0.82, 0.25)
-_LOGO_PLATE = (0.96, 0.96, 0.96)
-_LOGO_MARK = (0.85, 0.1, 0.12)
 _INSIDE = (0.28, 0.16, 0.08)
 
 
@@ -601,12 +599,6 @@ def _lid(p: _Parts, r: float, y: float, color: Color, knob: Color) -> None:
     """A flat lid of radius ``r`` resting at height ``y``, with a knob on top."""
     p.revolve_y([(0.0, y), (r, y), (r, y + 0.05), (0.0, y + 0.05)], color)
     p.revolve_y([(0.0, y + 0.05), (0.25 * r, y + 0.05), (0.2 * r, y + 0.12), (0.0, y + 0.12)], knob)
-
-
-def _logo(p: _Parts, w: float, h: float, y: float, z: float) -> None:
-    """The front logo: a white plate with a red centre, facing +z at ``z``."""
-    p.box((w, h, 0.06), (0, y, z - 0.01), _LOGO_PLATE)
-    p.box((0.55 * w, 0.5 * h, 0.08), (0, y, z), _LOGO_MARK)
 
 
 # ----------------------------------------------------------------------------- transfer world
