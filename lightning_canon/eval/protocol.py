@@ -178,10 +178,10 @@ def frame_shared(
     pooled one (:func:`mapping_angles`): how far the learned frame is shared across categories.
 
     Over the asymmetric (class 1) categories, the ones the pooled mapping is fitted on and whose
-    pose is unique; None when there is none.
+    pose is unique; None when there are fewer than two (one category is its own pool).
     """
     asymmetric = [a for c, a in angles.items() if int(classes[c]) == 1]
-    if not asymmetric:
+    if len(asymmetric) < 2:
         return None
     return sum(a <= threshold_deg for a in asymmetric) / len(asymmetric)
 

@@ -89,6 +89,7 @@ def test_mapping_angles_are_symmetry_aware_and_frame_shared_counts_asymmetric_ca
     assert frame_shared(angles, classes) == pytest.approx(2 / 3)
     assert frame_shared(angles, classes, threshold_deg=5.0) == 0.0
     assert frame_shared({"table": 0.0}, {"table": 4}) is None  # no asymmetric category
+    assert frame_shared({"car": 0.0, "table": 0.0}, {"car": 1, "table": 4}) is None  # one: its own
     assert mapping_angles(ConventionMappings(per_category, None), classes) == {}
 
 
