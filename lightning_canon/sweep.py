@@ -789,9 +789,11 @@ def run_sweep(rows: Sequence[Row], settings: SweepSettings, resume: bool = False
                 source = run_dir(settings, prior.get("same_as") or row.name, seed)
                 if prior.get("frame_agree30") is None:
                     prior["frame_agree30"] = _last_logged(source)
-                for metrics in prior["splits"].values():
-                    if "frame_shared30" not in metrics:
-                        metrics["frame_shared30"] = _stored_frame_shared(source)
+                missing = [m for m in prior["splits"].values() if "frame_shared30" not in m]
+                if missing:  # one value for the run, from its stored mapping
+                    shared = _stored_frame_shared(source)
+                    for metrics in missing:
+                        metrics["frame_shared30"] = shared
                 done[row.name, seed] = prior
     to_train = [(r, s) for r, s in runs if (r.name, s) not in done and r.same_as is None]
     data_prep_s = 0.0
