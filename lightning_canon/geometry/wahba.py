@@ -9,7 +9,10 @@ Everything here is batched over G independent groups (one group = one sequence, 
 pixels concatenated along N, padded points carrying zero weight). Nothing branches on tensor
 values, calls ``.item()`` or moves data to the host, so the functions can run inside a training
 step; ``torch.linalg.svd`` of the (G, 3, 3) cross-covariances is the only LAPACK/cuSOLVER call
-(note that on CUDA PyTorch's SVD itself waits for its convergence flag).
+(note that on CUDA PyTorch's SVD itself waits for its convergence flag). RANSAC's hypotheses
+(hundreds of tiny solves per group) and its global weighted solution get the same optimum in
+closed form instead (:func:`_rotation_closed_form`): a few dozen elementwise operations over
+all of them at once cost less than one LAPACK call per matrix.
 """
 
 from __future__ import annotations
@@ -171,6 +174,65 @@ def _rotation_from_cross_covariance(
     eye = torch.eye(3, dtype=B.dtype, device=B.device).expand_as(R)
     R = torch.where(ok[..., None, None], R, eye)
     return WahbaResult(R=R, ok=ok)
+
+
+def _rotation_closed_form(B: Tensor, valid: Tensor, rank_rtol: float | None = None) -> WahbaResult:
+    """The optimum of :func:`_rotation_from_cross_covariance` without an SVD, for large batches.
+
+    Same problem, same ``ok`` rule, computed in float64 from the invariants of B: with
+    ``b = |B|_F^2``, ``a = |cof B|_F^2`` and ``det B``, the squared singular values are the roots
+    of ``mu^3 - b mu^2 + a mu - det(B)^2`` (taken in trigonometric form). The largest eigenvalue
+    of Davenport's matrix is ``lam = s_1 + s_2 + d s_3`` with ``d = sign det B``, polished by one
+    Newton step on its characteristic quartic ``(lam^2 - b)^2 - 8 lam det B - 4 a``, and the
+    rotation follows from FOAM (Markley, 1993):
+    ``R = ((kappa + b) B + lam cof(B) - B B^T B) / zeta``, ``kappa = (lam^2 - b) / 2``,
+    ``zeta = kappa lam - det B = (s_1 + s_2)(s_1 + d s_3)(s_2 + d s_3)``; unique, as in the SVD
+    solution, iff ``s_2 + d s_3 > rank_rtol * s_1``.
+
+    Agrees with the SVD solution to float32 rounding. Every operation is elementwise over the
+    batch, so on CPU it is about three times as fast as batched ``torch.linalg.svd`` for
+    hundreds of matrices, and slower for a handful (where the SVD path is used).
+
+    Args:
+        B: (..., 3, 3) cross-covariances.
+        valid: (...,) bool, groups known to be valid so far.
+        rank_rtol: relative tolerance, default ``sqrt(eps)`` of B's dtype.
+
+    Returns:
+        WahbaResult with R (..., 3, 3) in B's dtype (identity where not ok) and ok (...,).
+    """
+    rtol = _default_rank_rtol(B.dtype) if rank_rtol is None else rank_rtol
+    finite = torch.isfinite(B).flatten(-2).all(-1)
+    Bd = torch.where(finite[..., None, None], B, 0.0).double()
+    scale = Bd.abs().amax(dim=(-2, -1), keepdim=True)
+    Bd = Bd / scale.clamp_min(torch.finfo(Bd.dtype).tiny)  # unit max-abs, as in the SVD path
+    cof = torch.linalg.cross(Bd.roll(-1, dims=-2), Bd.roll(-2, dims=-2), dim=-1)  # cofactors
+    det = (Bd[..., 0, :] * cof[..., 0, :]).sum(-1)
+    b = Bd.square().sum((-2, -1))  # s1^2 + s2^2 + s3^2
+    a = cof.square().sum((-2, -1))  # s1^2 s2^2 + s2^2 s3^2 + s3^2 s1^2
+    # Roots of the depressed cubic nu^3 + p nu + q (mu = nu + b / 3), all real as B^T B >= 0.
+    p = (a - b * b / 3.0).clamp_max(0.0)
+    q = a * b / 3.0 - 2.0 * b.pow(3) / 27.0 - det * det
+    r = (-p / 3.0).sqrt()
+    cos3 = (-q / (2.0 * r.pow(3)).clamp_min(torch.finfo(Bd.dtype).tiny)).clamp(-1.0, 1.0)
+    thirds = torch.arange(3, dtype=Bd.dtype, device=Bd.device) * (2.0 * math.pi / 3.0)
+    angles = torch.acos(cos3)[..., None] / 3.0 - thirds  # no host-to-device copy
+    mu = (b / 3.0)[..., None] + 2.0 * r[..., None] * torch.cos(angles)
+    s = mu.clamp_min(0.0).sqrt().sort(dim=-1, descending=True).values  # (..., 3)
+    d = torch.where(det < 0, -1.0, 1.0)
+    lam = s[..., 0] + s[..., 1] + d * s[..., 2]
+    t = lam * lam - b
+    slope = 4.0 * lam * t - 8.0 * det
+    lam = lam - torch.where(slope > 0, (t * t - 8.0 * det * lam - 4.0 * a) / slope, 0.0)
+    kappa = 0.5 * (lam * lam - b)
+    unique = (s[..., 1] + d * s[..., 2]) > rtol * s[..., 0]
+    ok = valid & finite & unique & (scale[..., 0, 0] > 0)
+    zeta = torch.where(ok, kappa * lam - det, 1.0)
+    R = (kappa + b)[..., None, None] * Bd + lam[..., None, None] * cof
+    R = (R - Bd @ Bd.transpose(-1, -2) @ Bd) / zeta[..., None, None]
+    ok = ok & torch.isfinite(R).flatten(-2).all(-1)
+    eye = torch.eye(3, dtype=R.dtype, device=R.device).expand_as(R)
+    return WahbaResult(R=torch.where(ok[..., None, None], R, eye).to(B.dtype), ok=ok)
 
 
 def weighted_wahba(
@@ -385,7 +447,7 @@ def ransac_wahba(
 
     1. ``iterations`` hypotheses, each from ``sample_size`` distinct points drawn successively
        with probability proportional to the remaining weight, fit by Wahba with unit weights
-       (the draw already accounts for the weights).
+       (the draw already accounts for the weights), in closed form.
     2. Inliers ``c_i(R) > cos(inlier_deg)``; score
        ``sum_i w_i [inlier_i] + 1e-3 * sum_i w_i c_i(R) / sum_i w_i``; best hypothesis wins.
     3. Refit by weighted Wahba on the best hypothesis' inliers if it has >= ``sample_size`` of
@@ -423,7 +485,6 @@ def ransac_wahba(
         positive = w > 0
         enough_points = positive.sum(-1) >= sample_size
         B_all = _weighted_pair_sum(pairs, w)  # (G, 9)
-        global_fit = _rotation_from_cross_covariance(B_all.view(G, 3, 3), valid)
 
         # 1. hypotheses
         idx = _sample_by_weight(w, iterations, sample_size, generator)  # (G, I, S)
@@ -432,9 +493,13 @@ def ransac_wahba(
         sample_pairs = sample_pairs.view(G, 9, iterations, sample_size)
         sample_w = (w.gather(1, flat_idx) > 0).to(w.dtype).view(G, iterations, sample_size)
         B_h = torch.einsum("gis,gkis->gik", sample_w, sample_pairs)  # (G, I, 9)
-        hyp = _rotation_from_cross_covariance(
-            B_h.view(G, iterations, 3, 3), valid[:, None].expand(G, iterations)
+        # The hypotheses and the global weighted solution (the last column) in one solve.
+        fits = _rotation_closed_form(
+            torch.cat([B_h, B_all[:, None]], dim=1).view(G, iterations + 1, 3, 3),
+            valid[:, None].expand(G, iterations + 1),
         )
+        hyp = WahbaResult(R=fits.R[:, :iterations], ok=fits.ok[:, :iterations])
+        global_fit = WahbaResult(R=fits.R[:, iterations], ok=fits.ok[:, iterations])
         R_h = hyp.R.reshape(G, iterations, 9)
 
         # 2. scores: hypotheses x points cosines, reduced to inlier weight sums. On CPU in

@@ -10,7 +10,14 @@ from scipy.spatial.transform import Rotation
 
 from benchmarks.bench_wahba import ransac_wahba_loop
 from lightning_canon.geometry.rotations import geodesic_deg, random_rotation
-from lightning_canon.geometry.wahba import _sample_by_weight, kabsch, ransac_wahba, weighted_wahba
+from lightning_canon.geometry.wahba import (
+    _rotation_closed_form,
+    _rotation_from_cross_covariance,
+    _sample_by_weight,
+    kabsch,
+    ransac_wahba,
+    weighted_wahba,
+)
 
 
 def _unit(x: torch.Tensor) -> torch.Tensor:
@@ -139,6 +146,62 @@ def test_weighted_wahba_shape_errors():
 
 
 # -------------------------------------------------------------------------------- ransac_wahba
+
+
+# ------------------------------------------------------------------- closed form (hypotheses)
+
+
+def _cross_covariances(count: int, points: int, outlier_ratio: float, seed: int):
+    """RANSAC-hypothesis-like B = sum_i dst_i src_i^T of a few unit pairs."""
+    src, dst, _, _ = _problem(count, points, outlier_ratio=outlier_ratio, noise_deg=5.0, seed=seed)
+    return dst.transpose(1, 2) @ src  # (count, 3, 3)
+
+
+@pytest.mark.parametrize(("points", "outlier_ratio"), [(4, 0.0), (4, 0.5), (4, 1.0), (50, 0.3)])
+def test_closed_form_matches_scipy_on_hypothesis_sized_problems(points, outlier_ratio):
+    src, dst, _, _ = _problem(40, points, outlier_ratio=outlier_ratio, noise_deg=5.0, seed=7)
+    B = dst.transpose(1, 2) @ src
+    res = _rotation_closed_form(B, torch.ones(40, dtype=torch.bool))
+    assert res.ok.all()
+    for g in range(40):
+        C, _ = Rotation.align_vectors(dst[g].numpy(), src[g].numpy())
+        torch.testing.assert_close(res.R[g], torch.from_numpy(C.as_matrix()), atol=1e-9, rtol=0)
+
+
+def test_closed_form_agrees_with_the_svd_solution_over_scales_and_signs():
+    g = torch.Generator().manual_seed(3)
+    # General matrices (half with det < 0) over 40 orders of magnitude, in float32 as in RANSAC.
+    B = torch.randn(4000, 3, 3, generator=g) * torch.logspace(-20, 20, 4000)[:, None, None]
+    B = torch.cat([B, _cross_covariances(500, 4, 0.5, seed=4).float()])
+    valid = torch.ones(B.shape[0], dtype=torch.bool)
+    svd, closed = _rotation_from_cross_covariance(B, valid), _rotation_closed_form(B, valid)
+    assert torch.equal(svd.ok, closed.ok) and closed.ok.float().mean() > 0.99
+    torch.testing.assert_close(closed.R, svd.R, atol=2e-5, rtol=0)
+    R = closed.R[closed.ok].double()
+    torch.testing.assert_close(R.transpose(1, 2) @ R, torch.eye(3, dtype=R.dtype).expand_as(R))
+    assert (torch.linalg.det(R) > 0).all()
+
+
+def test_closed_form_rejects_what_the_svd_rejects():
+    d = torch.float64
+    e = torch.eye(3, dtype=d)
+    B = torch.stack([
+        4.0 * torch.outer(e[0], e[1]),  # rank 1 (collinear points)
+        torch.diag(torch.tensor([1.0, 1.0, -1.0], dtype=d)),  # s2 + d s3 = 0: not unique
+        torch.zeros(3, 3, dtype=d),
+        torch.full((3, 3), math.nan, dtype=d),
+        torch.full((3, 3), math.inf, dtype=d),
+        torch.diag(torch.tensor([1.0, 1.0, 0.0], dtype=d)),  # rank 2: unique
+        torch.diag(torch.tensor([2.0, 1.0, -0.5], dtype=d)),  # det < 0: unique
+        e,
+    ])  # fmt: skip
+    valid = torch.ones(B.shape[0], dtype=torch.bool)
+    valid_too = valid.clone()
+    valid_too[-1] = False  # an invalid group stays invalid
+    svd, closed = _rotation_from_cross_covariance(B, valid_too), _rotation_closed_form(B, valid_too)
+    assert closed.ok.tolist() == [False, False, False, False, False, True, True, False]
+    assert torch.equal(closed.ok, svd.ok)
+    torch.testing.assert_close(closed.R, svd.R, atol=1e-12, rtol=0)
 
 
 def test_sampling_is_by_weight_without_replacement():
