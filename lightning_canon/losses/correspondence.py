@@ -171,6 +171,8 @@ def correspondence_loss(
         tau.detach() if isinstance(tau, Tensor) else tau,
     )
     with torch.no_grad():
-        hit = _argmax_is_target(cos_logits, safe_target).float()  # (B, h, w)
+        # The log-probabilities rank the vertices as the logits do, and are float32 (the
+        # logits are often bf16, whose scatter and max are several times slower on CPU).
+        hit = _argmax_is_target(log_probs, safe_target).float()  # (B, h, w)
         label_acc, _ = masked_image_mean(hit, mask)
     return {"corr_ce": corr_ce, "label_acc": label_acc, "loss": corr_ce}
