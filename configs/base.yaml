@@ -104,7 +104,7 @@ model:
     min_lr: 4.0e-4
     lora_lr: 1.0e-5
     weight_decay: 0.05
-    fused_optimizer: false           # true: the fused AdamW kernel, ~7 ms less per demo step (other rounding)
+    fused_optimizer: true            # the fused AdamW kernel (float16 falls back to the for-loop one)
     warmup_steps: 20
     readout: argmax                  # the most probable vertex per pixel, as the paper (docs/design.md section 12)
     pnp_reproj_px: 4.0

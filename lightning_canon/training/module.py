@@ -121,12 +121,12 @@ class CanonModule(LightningModule):
         lora_lr: peak learning rate of the LoRA parameters.
         weight_decay: AdamW weight decay (none on norms, biases and embeddings).
         betas: AdamW betas.
-        fused_optimizer: PyTorch's fused AdamW (one kernel for all parameters: about a fifth of
-            the plain AdamW's time in the CPU demo). Off by default. Gradient clipping works
-            with it in float32 and bf16 (:meth:`configure_gradient_clipping`); under float16
-            mixed precision the gradients carry the loss scale, Lightning refuses to clip them
-            in a fused optimiser, and a trainer with ``gradient_clip_val > 0`` gets the plain
-            AdamW, with a warning.
+        fused_optimizer: PyTorch's fused AdamW (one kernel for all parameters: about a third of
+            the plain AdamW's time in the CPU demo; on in configs/base.yaml). Gradient clipping
+            works with it in float32 and bf16 (:meth:`configure_gradient_clipping`); under
+            float16 mixed precision the gradients carry the loss scale, Lightning refuses to
+            clip them in a fused optimiser, and a trainer with ``gradient_clip_val > 0`` gets
+            the plain AdamW, with a warning.
         warmup_steps: linear warm-up steps.
         tau: softmax temperature until a ``TemperatureSchedule`` sets it (before every
             training step, from the schedule's first value on): what validating or predicting
