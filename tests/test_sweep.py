@@ -117,6 +117,7 @@ def test_dry_run_lists_rows_and_exact_commands(tmp_path, monkeypatch, capsys):
     assert "unknown row(s) nonsense" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # about a minute on a slow host; `-m slow` runs it
 def test_tiny_sweep_writes_table_plot_configs_resumes_and_survives_a_failure(tmp_path):
     tiny = tmp_path / "tiny.yaml"
     tiny.write_text(yaml.safe_dump(_tiny(tmp_path)))

@@ -98,6 +98,7 @@ def _metrics(run_dir: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
+@pytest.mark.slow  # about a minute on a slow host; `-m slow` runs it
 def test_fit_resume_and_validate_through_the_entry_point(tiny):
     root, tiny_path = tiny
     run_cli("fit", *_base(tiny_path))
