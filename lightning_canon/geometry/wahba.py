@@ -135,6 +135,20 @@ def _default_rank_rtol(dtype: torch.dtype) -> float:
     return math.sqrt(torch.finfo(dtype).eps)
 
 
+def _unit_max_abs(B: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """B scaled to unit max-abs, so tiny or huge weights neither under- nor overflow a solve.
+
+    Non-finite matrices (overflow of huge inputs: LAPACK must not see them) become zero.
+
+    Returns:
+        ``(B_scaled, finite (...,), scale (..., 1, 1))``; zero matrices keep scale 0.
+    """
+    finite = torch.isfinite(B).flatten(-2).all(-1)
+    B = torch.where(finite[..., None, None], B, 0.0)
+    scale = B.abs().amax(dim=(-2, -1), keepdim=True)
+    return B / scale.clamp_min(torch.finfo(B.dtype).tiny), finite, scale
+
+
 def _rotation_from_cross_covariance(
     B: Tensor, valid: Tensor, rank_rtol: float | None = None
 ) -> WahbaResult:
@@ -155,14 +169,7 @@ def _rotation_from_cross_covariance(
         WahbaResult with R (..., 3, 3) (identity where not ok) and ok (...,).
     """
     rtol = _default_rank_rtol(B.dtype) if rank_rtol is None else rank_rtol
-    # Scale to unit max-abs so tiny or huge weights neither under- nor overflow the SVD.
-    finite = (
-        torch.isfinite(B).flatten(-2).all(-1)
-    )  # overflow of huge inputs; LAPACK must not see it
-    B = torch.where(finite[..., None, None], B, 0.0)
-    scale = B.abs().amax(dim=(-2, -1), keepdim=True)
-    tiny = torch.finfo(B.dtype).tiny
-    Bn = B / scale.clamp_min(tiny)
+    Bn, finite, scale = _unit_max_abs(B)
     U, S, Vh = torch.linalg.svd(Bn)
     d = torch.sign(_det3(U) * _det3(Vh))
     d = torch.where(d == 0, torch.ones_like(d), d)
@@ -202,10 +209,7 @@ def _rotation_closed_form(B: Tensor, valid: Tensor, rank_rtol: float | None = No
         WahbaResult with R (..., 3, 3) in B's dtype (identity where not ok) and ok (...,).
     """
     rtol = _default_rank_rtol(B.dtype) if rank_rtol is None else rank_rtol
-    finite = torch.isfinite(B).flatten(-2).all(-1)
-    Bd = torch.where(finite[..., None, None], B, 0.0).double()
-    scale = Bd.abs().amax(dim=(-2, -1), keepdim=True)
-    Bd = Bd / scale.clamp_min(torch.finfo(Bd.dtype).tiny)  # unit max-abs, as in the SVD path
+    Bd, finite, scale = _unit_max_abs(B.double())
     cof = torch.linalg.cross(Bd.roll(-1, dims=-2), Bd.roll(-2, dims=-2), dim=-1)  # cofactors
     det = (Bd[..., 0, :] * cof[..., 0, :]).sum(-1)
     b = Bd.square().sum((-2, -1))  # s1^2 + s2^2 + s3^2
