@@ -161,7 +161,7 @@ class EvalTransform:
 
 
 class PhotometricBatchTransform:
-    """Photometric augmentation of a collated batch's images, all B*K views in one kornia call."""
+    """Photometric augmentation of a collated batch's images, all B*K views in one call."""
 
     def __init__(self, augmentation: PhotometricAugmentation | None = None) -> None:
         self.augmentation = augmentation if augmentation is not None else PhotometricAugmentation()
