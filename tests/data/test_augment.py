@@ -60,6 +60,20 @@ def test_colour_steps_match_kornias_torchvision_formulas(ours, theirs, lo, hi):
     torch.testing.assert_close(ours(x, f), theirs(x, f), atol=1e-6, rtol=0)
 
 
+def test_jitter_with_kornias_drawn_factors_and_order_gives_kornias_output():
+    torch.manual_seed(0)
+    x = _images(n=64, size=8)
+    jitter = kornia.augmentation.ColorJitter(0.4, 0.4, 0.2, 0.1, p=1.0)
+    theirs = jitter(x)
+    drawn = jitter._params  # factors per image (hue in turns) and the batch's order
+    factors = [drawn[f"{name}_factor"] for name in ("brightness", "contrast", "saturation", "hue")]
+    steps = (adjust_brightness, adjust_contrast, adjust_saturation, adjust_hue)
+    ours = x
+    for i in drawn["order"].tolist():
+        ours = steps[i](ours, factors[i])
+    torch.testing.assert_close(ours, theirs, atol=1e-5, rtol=0)
+
+
 def test_hue_shift_matches_kornia_and_colorsys():
     x = _images(n=5)
     x[0, :, :2, :2] = 0.5  # grey pixels keep their colour
