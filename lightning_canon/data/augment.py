@@ -267,7 +267,7 @@ class PhotometricAugmentation:
             raise ValueError(f"images must have shape (..., 3, H, W), got {tuple(images.shape)}")
         c = self.config
         lead = images.shape[:-3]
-        out = images.reshape(-1, *images.shape[-3:]).float().clone()  # (N, 3, H, W)
+        out = images.reshape(-1, *images.shape[-3:]).to(torch.float32, copy=True)  # (N, 3, H, W)
         n = out.shape[0]
         gen = torch.Generator().manual_seed(seed)
 
