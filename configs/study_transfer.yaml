@@ -18,7 +18,11 @@ data:
     val_shards: data/synthetic_transfer/val-*.tar              # 7 held-out instances per category
     # The convention mapping: each category's first shard, its first 8 training sequences.
     mapping_shards: data/synthetic_transfer/train-*-000000.tar
-    heldout_shards: data/synthetic_transfer/heldout-*.tar      # van, stool, jug, watering_can, vase
+    # The held-out categories (van, stool, jug, watering_can, vase; mixed in their shards): the
+    # first 25 shards (200 sequences, 40 per category) are scored; the other 38 fit each
+    # held-out category's own convention mapping for the evaluation's heldout_own split.
+    heldout_shards: data/synthetic_transfer/heldout-{000000..000024}.tar
+    heldout_mapping_shards: data/synthetic_transfer/heldout-{000025..000062}.tar
     max_eval_groups: 176             # every mapping group (22 x 8) in the in-training check
     synthetic:
       out_dir: data/synthetic_transfer

@@ -185,6 +185,11 @@ class SequenceGroupDataModule(L.LightningDataModule):
             sequences such as uCO3D's val subset), for the label-free view agreement during
             validation, or None.
         heldout_shards: held-out shards for ``test``, or None.
+        heldout_mapping_shards: shards of the held-out categories, disjoint from
+            ``heldout_shards``, read with ground truth to fit each held-out category's own
+            convention mapping (the paper's protocol: every benchmark category is mapped on its
+            own training split, whether the model trained on it or not); read only by the
+            evaluation (``lightning_canon.sweep``'s ``heldout_own`` split), or None.
         views_per_group: K, views per training group.
         groups_per_batch: B, groups per batch (training and evaluation).
         crop_size: crop side S in pixels.
@@ -223,6 +228,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
         val_shards: str | None = None,
         mapping_shards: str | None = None,
         heldout_shards: str | None = None,
+        heldout_mapping_shards: str | None = None,
         frames_shards: str | None = None,
         views_per_group: int = 4,
         groups_per_batch: int = 8,
@@ -268,6 +274,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
         self.val_shards = val_shards
         self.mapping_shards = mapping_shards
         self.heldout_shards = heldout_shards
+        self.heldout_mapping_shards = heldout_mapping_shards
         self.frames_shards = frames_shards
         self.views_per_group = views_per_group
         self.groups_per_batch = groups_per_batch
