@@ -36,10 +36,15 @@ whose resolved ``config.yaml`` is copied to ``RUN/config.yaml``. Its last checkp
 fixed budget; no checkpoint is picked by a validation score) is evaluated with
 :func:`lightning_canon.eval.evaluation.evaluate` on held-out instances (``data.val_shards``, split
 ``val``) and on held-out categories (``data.heldout_shards``, split ``heldout``), with the
-convention mapping fitted on training sequences (``data.mapping_shards``). The numbers are the
-headline protocol: ``mapped`` predictions, symmetry-aware error. ``--jobs N`` runs up to N
-training subprocesses at once; the runs are evaluated in this process one after the other, in
-table order, while later trainings go on, so the outputs do not depend on N.
+convention mapping fitted on training sequences (``data.mapping_shards``; a held-out category
+gets the one pooled over the asymmetric training categories). When the config also names
+``data.heldout_mapping_shards`` (other sequences of the held-out categories), the held-out
+categories are scored once more with each one's own convention mapping fitted there (split
+``heldout_own``: the paper's protocol, which maps every benchmark category on its own training
+split whether the model trained on it or not). The numbers are the headline protocol:
+``mapped`` predictions, symmetry-aware error. ``--jobs N`` runs up to N training subprocesses
+at once; the runs are evaluated in this process one after the other, in table order, while
+later trainings go on, so the outputs do not depend on N.
 
 Outputs in ``--out``: ``table.csv`` (one line per row x split; with several seeds, one line per
 row x split x seed and the row's ``mean``, ``std`` and ``worst`` lines), ``table.png`` (grouped
@@ -52,7 +57,8 @@ number of training categories, also ``scale.csv`` and ``scale.png`` (:func:`scal
 held-out-category accuracy against that number), and with runs trained on one category,
 ``control.csv`` (:func:`control_lines`: each against the category-agnostic run on its
 category); ``summary.md`` then has a section for each. ``--resume`` skips runs whose
-``result.json`` records a finished run of the same command; a failed run is reported,
+``result.json`` records a finished run of the same command (and evaluates the splits its
+config asks for and its result lacks, :func:`wanted_splits`); a failed run is reported,
 recorded and retried on resume, and the sweep goes on. Exit code: 0 when every run finished,
 1 when one failed, 2 on bad arguments.
 """
@@ -94,6 +100,7 @@ __all__ = [
     "main",
     "parse_seeds",
     "plan_rows",
+    "result_splits",
     "row_command",
     "run_dir",
     "run_sweep",
@@ -102,6 +109,7 @@ __all__ = [
     "study_records",
     "table_lines",
     "training_categories",
+    "wanted_splits",
 ]
 
 REPO = Path(__file__).resolve().parents[1]
@@ -111,6 +119,11 @@ FULL = "full"
 GRID_ORDER = ("no_pca", "sphere", "no_alignment", "k2", "k1")
 SPLITS = ("val", "heldout")
 SPLIT_SHARDS = {"val": "val_shards", "heldout": "heldout_shards"}
+# The held-out categories again, each mapped with its own convention mapping fitted on
+# data.heldout_mapping_shards (the paper's protocol for benchmark categories); evaluated only
+# for runs whose config names those shards.
+OWN_SPLIT = "heldout_own"
+OWN_MAPPING_SHARDS = "heldout_mapping_shards"
 SYMMETRY_CLASSES = ("0", "1", "2", "4")
 ASYMMETRIC = "1"
 HEADLINE = ("mapped", "symmetric")
@@ -558,12 +571,48 @@ def _split_metrics(report: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def _evaluate(row_dir: Path, settings: SweepSettings, config: dict[str, Any]) -> dict[str, Any]:
-    """Evaluate the run's last checkpoint on every split (module docstring)."""
+def _data_of(config: dict[str, Any]) -> dict[str, Any]:
+    return (config.get("data") or {}).get("init_args") or {}
+
+
+def wanted_splits(config: dict[str, Any]) -> tuple[str, ...]:
+    """The splits a run is evaluated on: ``val`` and ``heldout``, and ``heldout_own`` when its
+    config names ``data.heldout_mapping_shards``.
+
+    Args:
+        config: the run's resolved config (``config.yaml``).
+    """
+    return SPLITS + ((OWN_SPLIT,) if _data_of(config).get(OWN_MAPPING_SHARDS) else ())
+
+
+def _own_mapping_shards(data: dict[str, Any], heldout: str) -> str:
+    """``data.heldout_mapping_shards``, checked to share no shard with the scored ones."""
+    from lightning_canon.data.pipeline import expand_shards
+
+    own = data[OWN_MAPPING_SHARDS]
+    scored = {os.path.abspath(s) for s in expand_shards(heldout, check_manifest=False)}
+    shared = [s for s in expand_shards(own, check_manifest=False) if os.path.abspath(s) in scored]
+    if shared:
+        raise SweepError(
+            f"data.{OWN_MAPPING_SHARDS} and data.{SPLIT_SHARDS['heldout']} share "
+            f"{len(shared)} shard(s) (e.g. {shared[0]}): the held-out categories' own mapping "
+            "must be fitted on sequences the evaluation does not score"
+        )
+    return own
+
+
+def _evaluate(
+    row_dir: Path,
+    settings: SweepSettings,
+    config: dict[str, Any],
+    splits: Sequence[str] | None = None,
+) -> dict[str, Any]:
+    """Evaluate the run's last checkpoint on ``splits`` (default :func:`wanted_splits`; module
+    docstring)."""
     from lightning_canon.checkpoint import load_checkpoint
     from lightning_canon.eval.evaluation import evaluate
 
-    data = (config.get("data") or {}).get("init_args") or {}
+    data = _data_of(config)
     mapping_key = "mapping_shards" if data.get("mapping_shards") else "train_shards"
     mapping = data.get(mapping_key)
     if not mapping:
@@ -571,24 +620,27 @@ def _evaluate(row_dir: Path, settings: SweepSettings, config: dict[str, Any]) ->
     mapping = _category_restricted(data, mapping_key, mapping)
     ckpt_path = _train_dir(row_dir) / "checkpoints" / "last.ckpt"
     checkpoint = load_checkpoint(ckpt_path)
-    splits: dict[str, Any] = {}
-    for split in SPLITS:
-        shards = data.get(SPLIT_SHARDS[split])
+    metrics: dict[str, Any] = {}
+    for split in wanted_splits(config) if splits is None else splits:
+        key = SPLIT_SHARDS["heldout" if split == OWN_SPLIT else split]
+        shards = data.get(key)
         if not shards:
-            raise SweepError(f"the run's config names no data.{SPLIT_SHARDS[split]}")
-        shards = _category_restricted(data, SPLIT_SHARDS[split], shards)
+            raise SweepError(f"the run's config names no data.{key}")
+        shards = _category_restricted(data, key, shards)
         report = evaluate(
             checkpoint,
             shards,
-            mapping_from=mapping,
+            mapping_from=_own_mapping_shards(data, shards) if split == OWN_SPLIT else mapping,
             out=row_dir / "eval" / split,
             limit=settings.eval_limit,
             mapping_limit=settings.mapping_limit,
             batch_size=settings.eval_batch_size,
             progress=False,
         )
-        splits[split] = _split_metrics(report)
-    return splits
+        metrics[split] = _split_metrics(report)
+        if split == OWN_SPLIT:  # its mapping set holds no training category
+            metrics[split]["frame_shared30"] = None
+    return metrics
 
 
 def _category_restricted(data: dict[str, Any], key: str, shards: str) -> str:
@@ -719,6 +771,30 @@ def _evaluate_run(result: dict[str, Any], settings: SweepSettings) -> dict[str, 
     return result
 
 
+def _evaluate_new_splits(result: dict[str, Any], settings: SweepSettings) -> None:
+    """For ``--resume``: evaluate the splits a finished run's config asks for
+    (:func:`wanted_splits`) and its result has not, e.g. ``heldout_own`` after its shards were
+    named; the result (and its ``result.json``) gains them, its ``eval_wall_s`` their time. A
+    failure is reported and leaves the result as it was."""
+    import yaml
+
+    row_dir = run_dir(settings, result["row"], result.get("seed"))
+    config = yaml.safe_load((row_dir / "config.yaml").read_text())
+    new = [s for s in wanted_splits(config) if s not in result["splits"]]
+    if not new:
+        return
+    label = _label(settings, result["row"], result.get("seed"))
+    _say(f"{label}: finished earlier; evaluating its new split(s) {', '.join(new)} ...")
+    start = time.perf_counter()
+    try:
+        result["splits"].update(_evaluate(row_dir, settings, config, new))
+    except Exception as exn:  # the run's earlier numbers stand
+        _say(f"{label}: evaluating {', '.join(new)} failed: {type(exn).__name__}: {exn}")
+        return
+    result["eval_wall_s"] = (result.get("eval_wall_s") or 0.0) + time.perf_counter() - start
+    _write_json(_result_path(row_dir), result)
+
+
 def _alias(
     row: Row, seed: int | None, target: dict[str, Any], cmd: list[str], settings: SweepSettings
 ) -> dict[str, Any]:
@@ -738,7 +814,7 @@ def _alias(
 
 def _headline(result: dict[str, Any]) -> str:
     parts = []
-    for split in SPLITS:
+    for split in (*SPLITS, OWN_SPLIT):
         m = result.get("splits", {}).get(split)
         if m:
             parts.append(f"{split} Acc@30 {_pct(m['acc30'])} (asym {_pct(m['acc30_asymmetric'])})")
@@ -795,6 +871,8 @@ def run_sweep(rows: Sequence[Row], settings: SweepSettings, resume: bool = False
                     for metrics in missing:
                         metrics["frame_shared30"] = shared
                 done[row.name, seed] = prior
+                if not prior.get("same_as"):
+                    _evaluate_new_splits(prior, settings)
     to_train = [(r, s) for r, s in runs if (r.name, s) not in done and r.same_as is None]
     data_prep_s = 0.0
     if to_train:
@@ -819,6 +897,13 @@ def run_sweep(rows: Sequence[Row], settings: SweepSettings, resume: bool = False
             folder = run_dir(settings, row.name, seed)
             if (row.name, seed) in done:
                 result = done[row.name, seed]
+                target = next(
+                    (r for r in results if r["row"] == result.get("same_as") and r["seed"] == seed),
+                    None,
+                )
+                if target is not None and set(target["splits"]) - set(result["splits"]):
+                    result = _alias(row, seed, target, commands[row.name, seed], settings)
+                    _write_json(_result_path(folder), result)
                 _say(f"{prefix}: skipped (--resume: finished earlier) | {_headline(result)}")
             elif row.same_as is not None:
                 target = next(
@@ -889,6 +974,13 @@ def run_sweep(rows: Sequence[Row], settings: SweepSettings, resume: bool = False
 
 
 # ------------------------------------------------------------------------------------ output
+def result_splits(results: Sequence[dict[str, Any]]) -> tuple[str, ...]:
+    """The splits of a sweep's outputs: ``val`` and ``heldout``, and ``heldout_own`` when some
+    run was evaluated on it (the other runs' lines for it are then empty)."""
+    own = any(OWN_SPLIT in (r.get("splits") or {}) for r in results)
+    return SPLITS + ((OWN_SPLIT,) if own else ())
+
+
 def table_lines(results: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     """``table.csv``'s lines: one per row x split (a failed row: one line per split, no numbers).
 
@@ -899,8 +991,9 @@ def table_lines(results: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
         Dicts keyed by :data:`TABLE_COLUMNS`.
     """
     lines = []
+    splits = result_splits(results)
     for result in results:
-        for split in SPLITS:
+        for split in splits:
             metrics = result.get("splits", {}).get(split, {})
             line = {c: metrics.get(c) for c in TABLE_COLUMNS}
             line.update(
@@ -921,7 +1014,8 @@ def table_lines(results: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
 def _seeded_lines(results: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     """:func:`table_lines` with each line's ``seed``."""
     lines = table_lines(results)
-    for line, result in zip(lines, [r for r in results for _ in SPLITS], strict=True):
+    repeated = [r for r in results for _ in result_splits(results)]
+    for line, result in zip(lines, repeated, strict=True):
         line["seed"] = result.get("seed")
     return lines
 
@@ -995,7 +1089,7 @@ def seed_table_lines(results: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
         line.update(stat="seed", n_seeds=None)
     lines: list[dict[str, Any]] = []
     for row in dict.fromkeys(r["row"] for r in results):
-        for split in SPLITS:
+        for split in result_splits(results):
             group = [line for line in per_seed if line["row"] == row and line["split"] == split]
             lines += group
             stats = aggregate(group)
@@ -1022,18 +1116,19 @@ def study_records(
     """``study.json``: one record per row x seed x split, keyed by :data:`STUDY_RECORD_KEYS`.
 
     Accuracies are fractions and ``median_deg`` degrees (the headline protocol: mapped,
-    symmetry-aware); ``frame_agree30`` is the run's, the same on both splits. A failed run's
-    numbers are None (``null``).
+    symmetry-aware); ``frame_agree30`` is the run's, the same on every split. The splits are
+    :func:`result_splits`'s. A failed run's numbers are None (``null``).
 
     Args:
         results: from :func:`run_sweep`.
         default_seed: the seed of a run whose own is None (the base's ``seed_everything``).
     """
     records = []
+    splits = result_splits(results)
     for result in results:
         ok = result["status"] == "ok"
         seed = result.get("seed")
-        for split in SPLITS:
+        for split in splits:
             metrics = result.get("splits", {}).get(split, {}) if ok else {}
             records.append(
                 {
@@ -1076,6 +1171,10 @@ PLOT_BARS = (
     ("heldout", "acc30", "held-out categories", "tab:orange", None),
     ("heldout", "acc30_asymmetric", "held-out cat., asymmetric only", "tab:orange", "//"),
 )
+OWN_PLOT_BARS = (
+    (OWN_SPLIT, "acc30", "held-out cat., own mapping", "tab:green", None),
+    (OWN_SPLIT, "acc30_asymmetric", "held-out cat., own mapping, asym.", "tab:green", "//"),
+)
 
 
 def _plot(path: Path, results: Sequence[dict[str, Any]], seeds: Sequence[int | None]) -> None:
@@ -1090,18 +1189,19 @@ def _plot(path: Path, results: Sequence[dict[str, Any]], seeds: Sequence[int | N
     names = list(dict.fromkeys(r["row"] for r in results))
     lines = _seeded_lines(results)
     x = np.arange(len(names))
-    fig = Figure(figsize=(max(6.0, 1.1 * len(names) + 2), 4.0), dpi=110)
+    bars = PLOT_BARS + (OWN_PLOT_BARS if OWN_SPLIT in result_splits(results) else ())
+    fig = Figure(figsize=(max(6.0, 1.1 * len(names) * len(bars) / 4 + 2), 4.0), dpi=110)
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
-    width = 0.8 / len(PLOT_BARS)
-    for j, (split, key, label, color, hatch) in enumerate(PLOT_BARS):
+    width = 0.8 / len(bars)
+    for j, (split, key, label, color, hatch) in enumerate(bars):
         stats = [
             aggregate([ln for ln in lines if ln["row"] == name and ln["split"] == split])
             for name in names
         ]
         heights = [s.mean[key] if s.mean[key] is not None else 0.0 for s in stats]
         errors = [s.std[key] or 0.0 for s in stats] if several_seeds else None
-        positions = x + (j - (len(PLOT_BARS) - 1) / 2) * width
+        positions = x + (j - (len(bars) - 1) / 2) * width
         ax.bar(
             positions,
             heights,
@@ -1173,25 +1273,28 @@ def _deg(value: float | None) -> str:
 def _runs_md(results: Sequence[dict[str, Any]], with_seed: bool) -> list[str]:
     """The per-run Markdown table (with a seed column when the sweep has several)."""
     seed_head, seed_rule = ("seed | ", "---|") if with_seed else ("", "")
+    own = OWN_SPLIT in result_splits(results)
+    own_head, own_rule = ("held-out cat., own mapping | ", "---|") if own else ("", "")
     lines = [
         f"| row | {seed_head}val Acc@30 | val asym. | val median | val Acc@15 | val PnP fail | "
-        "held-out cat. Acc@30 | held-out median | frame agreement | frame shared | train time | "
-        "steps |",
-        f"|---|{seed_rule}---|---|---|---|---|---|---|---|---|---|---|",
+        f"held-out cat. Acc@30 | held-out median | {own_head}frame agreement | frame shared | "
+        "train time | steps |",
+        f"|---|{seed_rule}---|---|---|---|---|---|---|{own_rule}---|---|---|---|",
     ]
     for r in results:
         seed = f"{r.get('seed')} | " if with_seed else ""
         if r["status"] != "ok":
-            lines.append(
-                f"| {r['row']} | {seed}failed: {r.get('error')} |  |  |  |  |  |  |  |  |  |  |"
-            )
+            empty = " |" * (10 + own)
+            lines.append(f"| {r['row']} | {seed}failed: {r.get('error')} |{empty}")
             continue
         v, h = r["splits"]["val"], r["splits"]["heldout"]
+        own_cell = f"{_pct(_metric(r, OWN_SPLIT, 'acc30'))} | " if own else ""
         name = r["row"] + (f" (= {r['same_as']})" if r.get("same_as") else "")
         lines.append(
             f"| {name} | {seed}{_pct(v['acc30'])} | {_pct(v['acc30_asymmetric'])} | "
             f"{_deg(v['median_deg'])} | {_pct(v['acc15'])} | {_pct(v['pnp_failure_rate'])} | "
-            f"{_pct(h['acc30'])} | {_deg(h['median_deg'])} | {_pct(r.get('frame_agree30'))} | "
+            f"{_pct(h['acc30'])} | {_deg(h['median_deg'])} | {own_cell}"
+            f"{_pct(r.get('frame_agree30'))} | "
             f"{_pct(v.get('frame_shared30'))} | {_fmt_duration(r['train_wall_s'] or 0)} | "
             f"{r.get('steps')} |"
         )
@@ -1213,21 +1316,24 @@ def _stats_md(results: Sequence[dict[str, Any]]) -> list[str]:
             f"(worst {scale * worst:.1f}{unit}, seed {stats.worst_seed[key]})"
         )
 
+    splits = result_splits(results)
+    own = OWN_SPLIT in splits
     out = [
         "| row | seeds | val Acc@30 | val asym. | val median | held-out cat. Acc@30 | "
-        "held-out median | frame agreement | frame shared | train time (mean) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        f"held-out median | {'held-out cat., own mapping | ' if own else ''}frame agreement | "
+        "frame shared | train time (mean) |",
+        "|---|---|---|---|---|---|---|---|---|---|" + ("---|" if own else ""),
     ]
     for row in dict.fromkeys(r["row"] for r in results):
         runs = [r for r in results if r["row"] == row]
-        v, h = (
+        v, h, *o = (
             aggregate([ln for ln in lines if ln["row"] == row and ln["split"] == split])
-            for split in SPLITS
+            for split in splits
         )
         same_as = next((r["same_as"] for r in runs if r.get("same_as")), None)
         name = row + (f" (= {same_as})" if same_as else "")
         if v.n == 0:
-            out.append(f"| {name} | 0/{len(runs)} | failed |  |  |  |  |  |  |  |")
+            out.append(f"| {name} | 0/{len(runs)} | failed |" + "  |" * (7 + own))
             continue
         cells = [
             f"{v.n}/{len(runs)}",
@@ -1236,6 +1342,7 @@ def _stats_md(results: Sequence[dict[str, Any]]) -> list[str]:
             cell(v, "median_deg", False),
             cell(h, "acc30", True),
             cell(h, "median_deg", False),
+            *(cell(o[0], "acc30", True) for _ in o),
             cell(v, "frame_agree30", True),
             cell(v, "frame_shared30", True),
             _fmt_duration(v.mean["train_wall_s"] or 0),
@@ -1305,8 +1412,9 @@ def scale_lines(
 
     One line per finished run whose training categories are known (:func:`training_categories`),
     by number of categories, then row and seed: ``n_categories``, the ``heldout`` split's
-    Acc@30 (all and asymmetric) and median, the ``val`` split's Acc@30 (held-out instances of
-    the run's own training categories), the frame agreement and the categories.
+    Acc@30 (all and asymmetric) and median, the ``heldout_own`` split's Acc@30 (all and
+    asymmetric; None where the run has no such split), the ``val`` split's Acc@30 (held-out
+    instances of the run's own training categories), the frame agreement and the categories.
 
     Args:
         results: from :func:`run_sweep`.
@@ -1325,6 +1433,8 @@ def scale_lines(
                 "heldout_acc30": _metric(result, "heldout", "acc30"),
                 "heldout_acc30_asymmetric": _metric(result, "heldout", "acc30_asymmetric"),
                 "heldout_median_deg": _metric(result, "heldout", "median_deg"),
+                "heldout_own_acc30": _metric(result, OWN_SPLIT, "acc30"),
+                "heldout_own_acc30_asymmetric": _metric(result, OWN_SPLIT, "acc30_asymmetric"),
                 "val_acc30": _metric(result, "val", "acc30"),
                 "frame_agree30": result.get("frame_agree30"),
                 "frame_shared30": _metric(result, "val", "frame_shared30"),
@@ -1385,6 +1495,10 @@ def control_lines(
                 "agnostic_heldout_acc30": None
                 if agnostic is None
                 else _metric(agnostic, "heldout", "acc30"),
+                "single_heldout_own_acc30": _metric(single, OWN_SPLIT, "acc30"),
+                "agnostic_heldout_own_acc30": None
+                if agnostic is None
+                else _metric(agnostic, OWN_SPLIT, "acc30"),
             }
         )
     return lines
@@ -1402,6 +1516,7 @@ def _plot_scale(path: Path, lines: Sequence[dict[str, Any]]) -> None:
     for key, label, color in (
         ("heldout_acc30", "held-out categories", "tab:orange"),
         ("heldout_acc30_asymmetric", "held-out cat., asymmetric only", "tab:red"),
+        ("heldout_own_acc30", "held-out cat., own mapping", "tab:green"),
         ("val_acc30", "held-out instances (val)", "tab:blue"),
     ):
         points = [(ln["n_categories"], ln[key]) for ln in lines if ln[key] is not None]
@@ -1428,6 +1543,7 @@ def _plot_scale(path: Path, lines: Sequence[dict[str, Any]]) -> None:
 def _scale_md(scale: Sequence[dict[str, Any]], control: Sequence[dict[str, Any]]) -> list[str]:
     """The summary's data-scale and per-category sections (empty when there is nothing)."""
     out: list[str] = []
+    own = any(ln["heldout_own_acc30"] is not None for ln in scale)
     if len({ln["n_categories"] for ln in scale}) > 1:
         out += [
             "",
@@ -1438,8 +1554,9 @@ def _scale_md(scale: Sequence[dict[str, Any]], control: Sequence[dict[str, Any]]
             "categories).",
             "",
             "| row | training categories | runs | held-out cat. Acc@30 | held-out asym. | "
-            "val Acc@30 | frame agreement | frame shared |",
-            "|---|---|---|---|---|---|---|---|",
+            + ("own mapping | own mapping, asym. | " if own else "")
+            + "val Acc@30 | frame agreement | frame shared |",
+            "|---|---|---|---|---|---|---|---|" + ("---|---|" if own else ""),
         ]
         for row in dict.fromkeys(ln["row"] for ln in scale):
             group = [ln for ln in scale if ln["row"] == row]
@@ -1451,7 +1568,13 @@ def _scale_md(scale: Sequence[dict[str, Any]], control: Sequence[dict[str, Any]]
             out.append(
                 f"| {row} | {group[0]['n_categories']} | {len(group)} | "
                 f"{_pct(mean('heldout_acc30'))} | {_pct(mean('heldout_acc30_asymmetric'))} | "
-                f"{_pct(mean('val_acc30'))} | {_pct(mean('frame_agree30'))} | "
+                + (
+                    f"{_pct(mean('heldout_own_acc30'))} | "
+                    f"{_pct(mean('heldout_own_acc30_asymmetric'))} | "
+                    if own
+                    else ""
+                )
+                + f"{_pct(mean('val_acc30'))} | {_pct(mean('frame_agree30'))} | "
                 f"{_pct(mean('frame_shared30'))} |"
             )
         out += ["", "![held-out accuracy against training categories](scale.png)"]
@@ -1486,6 +1609,8 @@ SCALE_COLUMNS = (
     "heldout_acc30",
     "heldout_acc30_asymmetric",
     "heldout_median_deg",
+    "heldout_own_acc30",
+    "heldout_own_acc30_asymmetric",
     "val_acc30",
     "frame_agree30",
     "frame_shared30",
@@ -1504,6 +1629,8 @@ CONTROL_COLUMNS = (
     "difference",
     "single_heldout_acc30",
     "agnostic_heldout_acc30",
+    "single_heldout_own_acc30",
+    "agnostic_heldout_own_acc30",
 )
 
 

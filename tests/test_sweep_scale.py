@@ -130,8 +130,8 @@ class FakeScaleRuns:
         }
 
 
-@pytest.fixture
-def fake_scale(monkeypatch, tmp_path) -> FakeScaleRuns:
+def _fake_world(tmp_path: Path) -> Path:
+    """Empty training shards, one per category, and the manifest that names them."""
     shards = tmp_path / "world"
     shards.mkdir()
     for c in TRAINING:
@@ -144,7 +144,12 @@ def fake_scale(monkeypatch, tmp_path) -> FakeScaleRuns:
             }
         )
     )
-    fakes = FakeScaleRuns(shards)
+    return shards
+
+
+@pytest.fixture
+def fake_scale(monkeypatch, tmp_path) -> FakeScaleRuns:
+    fakes = FakeScaleRuns(_fake_world(tmp_path))
     monkeypatch.chdir(REPO)
     monkeypatch.setattr(sweep, "_prepare_data", lambda settings: 0.0)
     monkeypatch.setattr(sweep, "_train", fakes.train)
@@ -234,3 +239,146 @@ def test_control_pairs_each_single_run_with_the_widest_run_at_its_seed():
     assert lines[1]["difference"] == pytest.approx(0.1)
     assert lines[2]["difference"] is None
     assert [ln["n_categories"] for ln in scale_lines(results)] == [1, 1, 1, 2, 2, 3]
+
+
+# ------------------------------------------------------- held-out categories, own mapping
+def _own_world(root: Path) -> tuple[Path, dict]:
+    """A tiny run folder for the real ``_evaluate``: a random network's checkpoint and a world
+    written one sequence per shard, whose held-out shards are split into scored ones and ones
+    for the held-out categories' own mapping."""
+    import sys
+
+    sys.path.insert(0, str(REPO / "tests"))
+    import inference_helpers
+
+    from lightning_canon.data.synthetic import generate_dataset
+
+    data = root / "data"
+    generate_dataset(
+        out_dir=data,
+        sequences=20,
+        frames_per_sequence=2,
+        image_size=48,
+        seed=0,
+        val_fraction=0.2,
+        shard_size=1,
+        workers=1,
+        progress=False,
+    )
+    heldout = sorted(data.glob("heldout-*.tar"))
+    assert len(heldout) >= 2
+    row_dir = root / "full"
+    inference_helpers.make_checkpoint(row_dir / "train" / "run", mask_bias=20.0)
+    config = {
+        "data": {
+            "init_args": {
+                "train_shards": f"{data}/train-*.tar",
+                "val_shards": f"{data}/val-*.tar",
+                "mapping_shards": f"{data}/train-*.tar",
+                "heldout_shards": str(heldout[0]),
+                "heldout_mapping_shards": ",".join(str(p) for p in heldout[1:]),
+            }
+        }
+    }
+    return row_dir, config
+
+
+def test_heldout_own_split_maps_each_heldout_category_on_its_own_shards(tmp_path):
+    row_dir, config = _own_world(tmp_path)
+    assert sweep.wanted_splits(config) == ("val", "heldout", "heldout_own")
+    settings = sweep.SweepSettings(base=REPO / BASE, out=tmp_path, eval_limit=8, mapping_limit=8)
+    splits = sweep._evaluate(row_dir, settings, config)
+    assert list(splits) == ["val", "heldout", "heldout_own"]
+    pooled, own = splits["heldout"], splits["heldout_own"]
+    assert own["num_images"] == pooled["num_images"] > 0  # the same images
+    assert {v["mapping_source"] for v in pooled["per_category"].values()} == {"global"}
+    assert {v["mapping_source"] for v in own["per_category"].values()} == {"category"}
+    assert own["frame_shared30"] is None
+    report = json.loads((row_dir / "eval" / "heldout_own" / "summary.json").read_text())
+    named = config["data"]["init_args"]["heldout_mapping_shards"].split(",")
+    assert [Path(s).name for s in report["mapping"]["shards"]] == [Path(s).name for s in named]
+    # without the shards named: the two splits of every run
+    del config["data"]["init_args"]["heldout_mapping_shards"]
+    assert sweep.wanted_splits(config) == ("val", "heldout")
+
+
+def test_heldout_own_mapping_on_scored_shards_is_refused(tmp_path):
+    row_dir, config = _own_world(tmp_path)
+    data = config["data"]["init_args"]
+    data["heldout_mapping_shards"] += "," + data["heldout_shards"]
+    settings = sweep.SweepSettings(base=REPO / BASE, out=tmp_path, eval_limit=8, mapping_limit=8)
+    with pytest.raises(sweep.SweepError, match="share 1 shard"):
+        sweep._evaluate(row_dir, settings, config, ["heldout_own"])
+
+
+def test_the_transfer_study_scores_and_maps_heldout_categories_on_disjoint_shards():
+    data = sweep._load_yaml(REPO / BASE)["data"]["init_args"]
+    from webdataset.shardlists import expand_urls
+
+    scored, own = expand_urls(data["heldout_shards"]), expand_urls(data["heldout_mapping_shards"])
+    assert len(scored) == 25 and len(own) == 38 and not set(scored) & set(own)
+
+
+class FakeOwnRuns(FakeScaleRuns):
+    """:class:`FakeScaleRuns` whose configs name held-out mapping shards; ``old`` evaluates as a
+    sweep before the ``heldout_own`` split did (val and heldout only)."""
+
+    def __init__(self, shards: Path) -> None:
+        super().__init__(shards)
+        self.old = True
+        self.evaluated: list[tuple[str, tuple[str, ...]]] = []
+
+    def train(self, row_dir: Path, settings, cmd: list[str]) -> tuple[int, float]:
+        code = super().train(row_dir, settings, cmd)
+        path = row_dir / "train" / "run" / "config.yaml"
+        config = yaml.safe_load(path.read_text())
+        config["data"]["init_args"]["heldout_mapping_shards"] = f"{self.shards}/heldout-9*.tar"
+        path.write_text(yaml.safe_dump(config))
+        return code
+
+    def evaluate(self, row_dir: Path, settings, config: dict, splits=None) -> dict:
+        every = super().evaluate(row_dir, settings, config)
+        wanted = ("val", "heldout") if self.old else sweep.wanted_splits(config)
+        wanted = wanted if splits is None else tuple(splits)
+        self.evaluated.append((config["row"], wanted))
+        every["heldout_own"] = {**every["heldout"], "acc30": every["heldout"]["acc30"] + 0.25}
+        return {s: every[s] for s in wanted}
+
+
+def test_resume_evaluates_the_heldout_own_split_of_runs_evaluated_before_it(
+    monkeypatch, tmp_path
+):
+    monkeypatch.chdir(REPO)
+    fakes = FakeOwnRuns(_fake_world(tmp_path))
+    monkeypatch.setattr(sweep, "_prepare_data", lambda settings: 0.0)
+    monkeypatch.setattr(sweep, "_train", fakes.train)
+    monkeypatch.setattr(sweep, "_evaluate", fakes.evaluate)
+    out = tmp_path / "transfer"
+    argv = ["--base", BASE, "--grid", GRID, "--out", str(out), "--rows", "full,scale_n02"]
+    assert main(argv) == 0
+    records = json.loads((out / "study.json").read_text())
+    assert {r["split"] for r in records} == {"val", "heldout"}
+    header = next(csv.reader(open(out / "scale.csv")))
+    assert header == list(SCALE_COLUMNS)
+    assert "own mapping" not in (out / "summary.md").read_text()
+
+    fakes.old = False
+    fakes.evaluated.clear()
+    assert main([*argv, "--resume"]) == 0
+    assert fakes.trained == ["full", "scale_n02"]  # nothing trained again
+    assert fakes.evaluated == [("full", ("heldout_own",)), ("scale_n02", ("heldout_own",))]
+    records = json.loads((out / "study.json").read_text())
+    own = {r["row"]: r["acc30"] for r in records if r["split"] == "heldout_own"}
+    assert own == pytest.approx({"full": 0.75, "scale_n02": 0.35})
+    result = json.loads((out / "full" / "result.json").read_text())
+    assert set(result["splits"]) == {"val", "heldout", "heldout_own"}
+    with open(out / "scale.csv") as f:
+        scale = {ln["row"]: ln for ln in csv.DictReader(f)}
+    assert float(scale["full"]["heldout_own_acc30"]) == pytest.approx(0.75)
+    assert float(scale["full"]["heldout_acc30"]) == pytest.approx(0.5)
+    summary = (out / "summary.md").read_text()
+    assert "held-out cat., own mapping" in summary and "75.0%" in summary
+    # a third resume has nothing left to evaluate
+    fakes.evaluated.clear()
+    assert main([*argv, "--resume"]) == 0
+    assert fakes.evaluated == []
