@@ -113,8 +113,11 @@ def make_checkpoint(
     return path
 
 
-def make_shards(folder: Path, sequences: int = 12, frames: int = 2, size: int = 48) -> Path:
-    """A tiny synthetic world: ``folder/{train,val,heldout}-*.tar`` with ground truth."""
+def make_shards(
+    folder: Path, sequences: int = 12, frames: int = 2, size: int = 48, shard_size: int = 64
+) -> Path:
+    """A tiny synthetic world: ``folder/{train,val,heldout}-*.tar`` with ground truth, at most
+    ``shard_size`` sequences per shard."""
     from lightning_canon.data.synthetic import generate_dataset
 
     generate_dataset(
@@ -124,6 +127,7 @@ def make_shards(folder: Path, sequences: int = 12, frames: int = 2, size: int = 
         image_size=size,
         seed=0,
         val_fraction=0.2,
+        shard_size=shard_size,
         workers=1,
         progress=False,
     )

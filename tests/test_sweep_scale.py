@@ -251,20 +251,7 @@ def _own_world(root: Path) -> tuple[Path, dict]:
     sys.path.insert(0, str(REPO / "tests"))
     import inference_helpers
 
-    from lightning_canon.data.synthetic import generate_dataset
-
-    data = root / "data"
-    generate_dataset(
-        out_dir=data,
-        sequences=20,
-        frames_per_sequence=2,
-        image_size=48,
-        seed=0,
-        val_fraction=0.2,
-        shard_size=1,
-        workers=1,
-        progress=False,
-    )
+    data = inference_helpers.make_shards(root / "data", sequences=20, shard_size=1)
     heldout = sorted(data.glob("heldout-*.tar"))
     assert len(heldout) >= 2
     row_dir = root / "full"
@@ -345,9 +332,7 @@ class FakeOwnRuns(FakeScaleRuns):
         return {s: every[s] for s in wanted}
 
 
-def test_resume_evaluates_the_heldout_own_split_of_runs_evaluated_before_it(
-    monkeypatch, tmp_path
-):
+def test_resume_evaluates_the_heldout_own_split_of_runs_evaluated_before_it(monkeypatch, tmp_path):
     monkeypatch.chdir(REPO)
     fakes = FakeOwnRuns(_fake_world(tmp_path))
     monkeypatch.setattr(sweep, "_prepare_data", lambda settings: 0.0)
