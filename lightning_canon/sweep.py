@@ -118,12 +118,12 @@ FULL = "full"
 # The paper's Table 3 order; grid files not listed here follow, sorted by name.
 GRID_ORDER = ("no_pca", "sphere", "no_alignment", "k2", "k1")
 SPLITS = ("val", "heldout")
-SPLIT_SHARDS = {"val": "val_shards", "heldout": "heldout_shards"}
 # The held-out categories again, each mapped with its own convention mapping fitted on
 # data.heldout_mapping_shards (the paper's protocol for benchmark categories); evaluated only
 # for runs whose config names those shards.
 OWN_SPLIT = "heldout_own"
 OWN_MAPPING_SHARDS = "heldout_mapping_shards"
+SPLIT_SHARDS = {"val": "val_shards", "heldout": "heldout_shards", OWN_SPLIT: "heldout_shards"}
 SYMMETRY_CLASSES = ("0", "1", "2", "4")
 ASYMMETRIC = "1"
 HEADLINE = ("mapped", "symmetric")
@@ -622,7 +622,7 @@ def _evaluate(
     checkpoint = load_checkpoint(ckpt_path)
     metrics: dict[str, Any] = {}
     for split in wanted_splits(config) if splits is None else splits:
-        key = SPLIT_SHARDS["heldout" if split == OWN_SPLIT else split]
+        key = SPLIT_SHARDS[split]
         shards = data.get(key)
         if not shards:
             raise SweepError(f"the run's config names no data.{key}")
@@ -743,16 +743,21 @@ def _train_run(
     return result
 
 
+def _run_config(row_dir: Path) -> dict[str, Any]:
+    """The run's resolved config, as its training wrote it (``RUN/config.yaml``)."""
+    import yaml
+
+    return yaml.safe_load((row_dir / "config.yaml").read_text())
+
+
 def _evaluate_run(result: dict[str, Any], settings: SweepSettings) -> dict[str, Any]:
     """Evaluate a trained run (:func:`_train_run`) in this process; a failure is recorded."""
     if result["status"] != "trained":
         return result
     import warnings
 
-    import yaml
-
     row_dir = run_dir(settings, result["row"], result["seed"])
-    config = yaml.safe_load((row_dir / "config.yaml").read_text())
+    config = _run_config(row_dir)
     result["status"] = "failed"
     start = time.perf_counter()
     try:
@@ -776,10 +781,8 @@ def _evaluate_new_splits(result: dict[str, Any], settings: SweepSettings) -> Non
     (:func:`wanted_splits`) and its result has not, e.g. ``heldout_own`` after its shards were
     named; the result (and its ``result.json``) gains them, its ``eval_wall_s`` their time. A
     failure is reported and leaves the result as it was."""
-    import yaml
-
     row_dir = run_dir(settings, result["row"], result.get("seed"))
-    config = yaml.safe_load((row_dir / "config.yaml").read_text())
+    config = _run_config(row_dir)
     new = [s for s in wanted_splits(config) if s not in result["splits"]]
     if not new:
         return
@@ -898,7 +901,11 @@ def run_sweep(rows: Sequence[Row], settings: SweepSettings, resume: bool = False
             if (row.name, seed) in done:
                 result = done[row.name, seed]
                 target = next(
-                    (r for r in results if r["row"] == result.get("same_as") and r["seed"] == seed),
+                    (
+                        r
+                        for r in results
+                        if r["row"] == result.get("same_as") and r.get("seed") == seed
+                    ),
                     None,
                 )
                 if target is not None and set(target["splits"]) - set(result["splits"]):
@@ -1014,7 +1021,8 @@ def table_lines(results: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
 def _seeded_lines(results: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     """:func:`table_lines` with each line's ``seed``."""
     lines = table_lines(results)
-    repeated = [r for r in results for _ in result_splits(results)]
+    splits = result_splits(results)
+    repeated = [r for r in results for _ in splits]
     for line, result in zip(lines, repeated, strict=True):
         line["seed"] = result.get("seed")
     return lines
@@ -1342,7 +1350,7 @@ def _stats_md(results: Sequence[dict[str, Any]]) -> list[str]:
             cell(v, "median_deg", False),
             cell(h, "acc30", True),
             cell(h, "median_deg", False),
-            *(cell(o[0], "acc30", True) for _ in o),
+            *([cell(o[0], "acc30", True)] if o else []),
             cell(v, "frame_agree30", True),
             cell(v, "frame_shared30", True),
             _fmt_duration(v.mean["train_wall_s"] or 0),
