@@ -47,6 +47,7 @@ from lightning_canon.data.pipeline import (
     Example,
     GroupStream,
     SkipCounter,
+    check_shard_stages,
     expand_shards,
     single_threaded_opencv,
 )
@@ -216,6 +217,14 @@ class SequenceGroupDataModule(L.LightningDataModule):
             the shards must be written one category per shard, ``data_prep.synthetic
             --shard-by-category``); ``heldout_shards`` and ``frames_shards`` are kept whole.
             None: every category.
+        category_schedule: a curriculum over the training categories, ``[[start_step,
+            categories], ...]``: from training step ``start_step`` on, the training stream draws
+            only the shards of ``categories`` (a list of names, or None for every training
+            category); the first stage starts at step 0 and the steps increase. The shards
+            must be written one category per shard, as for ``train_categories``, and every
+            category named must be a training category. Validation, the convention mapping
+            and the frame check see every training category throughout. None: every training
+            category from the first step.
 
     The arguments are saved (``save_hyperparameters``) as plain data (paths as strings), so
     every checkpoint holds them as ``datamodule_hyper_parameters`` and still loads with
@@ -247,6 +256,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
         seed: int = 0,
         synthetic: dict[str, Any] | None = None,
         train_categories: list[str] | None = None,
+        category_schedule: list[tuple[int, list[str] | None]] | None = None,
     ) -> None:
         super().__init__()
         for name, value in [
@@ -293,6 +303,18 @@ class SequenceGroupDataModule(L.LightningDataModule):
         self.seed = seed
         self.synthetic = synthetic
         self.train_categories = None if train_categories is None else list(train_categories)
+        self.category_schedule = (
+            None
+            if category_schedule is None
+            else [
+                (int(start), None if names is None else list(names))
+                for start, names in category_schedule
+            ]
+        )
+        if self.category_schedule is not None:
+            check_category_schedule(self.category_schedule)
+            if train_sampling != "resampled":
+                raise ValueError('category_schedule needs train_sampling: "resampled"')
         # Shared with the workers; must exist before any DataLoader starts its workers.
         self._global_step = SharedStep(0)
         self._skip_counter = SkipCounter()
@@ -431,9 +453,31 @@ class SequenceGroupDataModule(L.LightningDataModule):
             skip_counter=self._skip_counter,
             # decode only the K views used; the transform then keeps all K of them
             select_views=StratifiedViews(self.views_per_group),
+            shard_stages=self._shard_stages(),
+            step=self._global_step,
             **self._ranks(),
         )
         return self._loader(stream, persistent=True)
+
+    def _shard_stages(self) -> list[tuple[int, list[str]]] | None:
+        """``category_schedule`` as the training shards of each stage."""
+        if self.category_schedule is None:
+            return None
+        shards = self._resolved("train")
+        stages = []
+        for start, names in self.category_schedule:
+            if names is None:
+                stages.append((start, shards))
+                continue
+            if self.train_categories is not None:
+                outside = [c for c in names if c not in self.train_categories]
+                if outside:
+                    raise ValueError(
+                        f"category_schedule: {', '.join(outside)} at step {start} "
+                        "not in train_categories"
+                    )
+            stages.append((start, category_shards(shards, names, "train_shards")))
+        return stages
 
     def eval_dataloader(
         self,
@@ -553,6 +597,12 @@ def category_shards(
         raise ManifestError(f"train_categories: {what} hold no shard of {', '.join(missing)}")
     wanted = set(categories)
     return [shard for shard, category in named.items() if category in wanted]
+
+
+def check_category_schedule(schedule: list[tuple[int, list[str] | None]]) -> None:
+    """Refuse a ``category_schedule`` that is empty, does not start at step 0, has steps that
+    do not increase, or names no category in a stage."""
+    check_shard_stages([(start, ["all"] if names is None else names) for start, names in schedule])
 
 
 def _check_labelled(name: str, shard: str) -> None:

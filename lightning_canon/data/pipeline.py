@@ -11,7 +11,10 @@ Stream of one reader (one DataLoader worker of one rank)::
   in persistent workers). Shards are drawn either
 
   - with replacement (``replacement=True``): ``wds.ResampledShards``, seeded per (seed, rank,
-    worker); any shard may be read by several readers, or none, in a given stretch; or
+    worker); any shard may be read by several readers, or none, in a given stretch; with
+    ``shard_stages`` (a curriculum) each draw is from the shards of the stage that the trainer's
+    global step (``step``, shared with the workers) has reached, by the same generator, so a
+    single stage of every shard draws exactly what ``wds.ResampledShards`` does; or
   - in passes without replacement (``replacement=False``): pass ``e`` shuffles the shard list
     with (seed, e), the same on every reader, and reader ``p`` of ``n`` (as for evaluation,
     below) reads shards ``p, p + n, ...`` of it (:func:`pass_shards`), then goes on to pass
@@ -42,6 +45,7 @@ Stream of one reader (one DataLoader worker of one rank)::
 
 from __future__ import annotations
 
+import bisect
 import glob
 import io
 import itertools
@@ -66,6 +70,7 @@ __all__ = [
     "CorruptSampleWarning",
     "GroupStream",
     "SkipCounter",
+    "check_shard_stages",
     "collate_examples",
     "pack_tensors",
     "expand_shards",
@@ -362,6 +367,12 @@ class GroupStream(IterableDataset):
         rank, world_size: this process's place among the training processes, as the trainer
             knows it; None: read in each reader from ``RANK``/``WORLD_SIZE`` or
             ``torch.distributed`` (``wds.utils.pytorch_worker_info``). Give both or neither.
+        shard_stages: a curriculum for the resampled stream with replacement: ``(start_step,
+            shards)`` pairs, the first at step 0, steps increasing; from ``start_step`` on, shards
+            are drawn from that stage's list only (the trainer's global step is read from
+            ``step`` at every draw, so a stage begins within the prefetch and shuffle-buffer
+            delay of its step). None: every draw from ``shards``.
+        step: the global step shared with the workers (needed with ``shard_stages``).
     """
 
     def __init__(
@@ -384,10 +395,18 @@ class GroupStream(IterableDataset):
         select_views: ViewSelector | None = None,
         rank: int | None = None,
         world_size: int | None = None,
+        shard_stages: Sequence[tuple[int, Sequence[str]]] | None = None,
+        step: Any = None,
     ) -> None:
         super().__init__()
         if not shards:
             raise ValueError("GroupStream needs at least one shard")
+        if shard_stages is not None:
+            check_shard_stages(shard_stages)
+            if not (resampled and replacement):
+                raise ValueError("shard_stages needs the resampled stream with replacement")
+            if step is None:
+                raise ValueError("shard_stages needs the shared global step (step=...)")
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if resampled and (epoch_batches is None or epoch_batches < 1):
@@ -415,6 +434,12 @@ class GroupStream(IterableDataset):
         self.skip_counter = skip_counter if skip_counter is not None else SkipCounter()
         self.drop_last = drop_last
         self.select_views = select_views
+        self.shard_stages = (
+            None
+            if shard_stages is None
+            else [(int(start), list(stage)) for start, stage in shard_stages]
+        )
+        self.step = step
         self._stream: Iterator[Example] | None = None
         self._passes = 0
 
@@ -514,7 +539,9 @@ class GroupStream(IterableDataset):
         seeds = [self.seed, rank, worker]
         rng = np.random.default_rng(seeds)
         shuffle_rng = random.Random(int(rng.integers(2**63)))
-        if self.replacement:
+        if self.replacement and self.shard_stages is not None:
+            urls = _staged_shards(self.shard_stages, self.step, self.seed, rank * 1000 + worker)
+        elif self.replacement:
             urls = iter(
                 wds.ResampledShards(
                     self.shards,
@@ -581,6 +608,36 @@ class GroupStream(IterableDataset):
             if batch is None:
                 return
             yield batch
+
+
+def check_shard_stages(stages: Sequence[tuple[int, Sequence[str]]]) -> None:
+    """Refuse a curriculum that is empty, does not start at step 0, has steps that do not
+    increase, or a stage without shards."""
+    if not stages:
+        raise ValueError("shard_stages needs at least one stage")
+    starts = [int(start) for start, _ in stages]
+    if starts[0] != 0:
+        raise ValueError(f"the first stage must start at step 0, got {starts[0]}")
+    if any(b <= a for a, b in zip(starts, starts[1:])):
+        raise ValueError(f"stage start steps must increase, got {starts}")
+    for start, shards in stages:
+        if not shards:
+            raise ValueError(f"the stage starting at step {start} is empty")
+
+
+def _staged_shards(
+    stages: Sequence[tuple[int, Sequence[str]]], step: Any, seed: int, worker_seed: int
+) -> Iterator[dict]:
+    """Endless shard draws with replacement from the stage that ``step.get()`` has reached.
+
+    The generator is seeded as ``wds.ResampledShards(deterministic=True)`` seeds its first
+    epoch, and draws the same way, so one stage holding every shard reproduces it.
+    """
+    rng = random.Random(wds.utils.make_seed(worker_seed, 0, seed))
+    starts = [start for start, _ in stages]
+    while True:
+        current = stages[bisect.bisect_right(starts, step.get()) - 1][1]
+        yield {"url": current[rng.randint(0, len(current) - 1)]}
 
 
 def _open_shards(urls: Iterator[dict], handler: Callable[[BaseException], bool]) -> Iterator[dict]:
