@@ -539,17 +539,18 @@ class GroupStream(IterableDataset):
         seeds = [self.seed, rank, worker]
         rng = np.random.default_rng(seeds)
         shuffle_rng = random.Random(int(rng.integers(2**63)))
-        if self.replacement and self.shard_stages is not None:
-            urls = _staged_shards(self.shard_stages, self.step, self.seed, rank * 1000 + worker)
-        elif self.replacement:
-            urls = iter(
-                wds.ResampledShards(
-                    self.shards,
-                    seed=self.seed,
-                    worker_seed=lambda: rank * 1000 + worker,  # wds.utils.pytorch_worker_seed
-                    deterministic=True,
+        if self.replacement:
+            if self.shard_stages is not None:
+                urls = _staged_shards(self.shard_stages, self.step, self.seed, rank * 1000 + worker)
+            else:
+                urls = iter(
+                    wds.ResampledShards(
+                        self.shards,
+                        seed=self.seed,
+                        worker_seed=lambda: rank * 1000 + worker,  # wds.utils.pytorch_worker_seed
+                        deterministic=True,
+                    )
                 )
-            )
             raw = _raw_shuffle(self._raw_samples(urls), self.shuffle_buffer, shuffle_rng)
         else:
             raw = self._passes_without_replacement(
