@@ -619,7 +619,7 @@ def check_shard_stages(stages: Sequence[tuple[int, Sequence[str]]]) -> None:
     starts = [int(start) for start, _ in stages]
     if starts[0] != 0:
         raise ValueError(f"the first stage must start at step 0, got {starts[0]}")
-    if any(b <= a for a, b in zip(starts, starts[1:])):
+    if any(b <= a for a, b in itertools.pairwise(starts)):
         raise ValueError(f"stage start steps must increase, got {starts}")
     for start, shards in stages:
         if not shards:
