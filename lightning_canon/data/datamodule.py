@@ -219,12 +219,14 @@ class SequenceGroupDataModule(L.LightningDataModule):
             None: every category.
         category_schedule: a curriculum over the training categories, ``[[start_step,
             categories], ...]``: from training step ``start_step`` on, the training stream draws
-            only the shards of ``categories`` (a list of names, or None for every training
-            category); the first stage starts at step 0 and the steps increase. The shards
-            must be written one category per shard, as for ``train_categories``, and every
-            category named must be a training category. Validation, the convention mapping
-            and the frame check see every training category throughout. None: every training
-            category from the first step.
+            only the shards of ``categories``: a list of names, a number n (the first n
+            training categories: ``train_categories`` in its order, else the categories in the
+            order of their first shard in ``train_shards``; all of them when there are at most
+            n), or None (every training category). The first stage starts at step 0 and the
+            steps increase. The shards must be written one category per shard, as for
+            ``train_categories``, and every category named must be a training category.
+            Validation, the convention mapping and the frame check see every training category
+            throughout. None: every training category from the first step.
 
     The arguments are saved (``save_hyperparameters``) as plain data (paths as strings), so
     every checkpoint holds them as ``datamodule_hyper_parameters`` and still loads with
@@ -256,7 +258,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
         seed: int = 0,
         synthetic: dict[str, Any] | None = None,
         train_categories: list[str] | None = None,
-        category_schedule: list[tuple[int, list[str] | None]] | None = None,
+        category_schedule: list[tuple[int, list[str] | int | None]] | None = None,
     ) -> None:
         super().__init__()
         for name, value in [
@@ -307,7 +309,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
             None
             if category_schedule is None
             else [
-                (int(start), None if names is None else list(names))
+                (int(start), names if names is None or isinstance(names, int) else list(names))
                 for start, names in category_schedule
             ]
         )
@@ -463,10 +465,15 @@ class SequenceGroupDataModule(L.LightningDataModule):
         """``category_schedule`` as the training shards of each stage."""
         if self.category_schedule is None:
             return None
+        from lightning_canon.data.synthetic import category_of_shard
+
         shards = self._resolved("train")
+        order = self.train_categories or list(dict.fromkeys(map(category_of_shard, shards)))
         stages = []
         for start, names in self.category_schedule:
-            if names is None:
+            if isinstance(names, int):
+                names = order[:names]
+            if names is None or len(set(names)) == len(order):
                 stages.append((start, shards))
                 continue
             if self.train_categories is not None:
@@ -599,10 +606,15 @@ def category_shards(
     return [shard for shard, category in named.items() if category in wanted]
 
 
-def check_category_schedule(schedule: list[tuple[int, list[str] | None]]) -> None:
+def check_category_schedule(schedule: list[tuple[int, list[str] | int | None]]) -> None:
     """Refuse a ``category_schedule`` that is empty, does not start at step 0, has steps that
-    do not increase, or names no category in a stage."""
-    check_shard_stages([(start, ["all"] if names is None else names) for start, names in schedule])
+    do not increase, or names no category in a stage (an empty list, or a number below 1)."""
+    stages = []
+    for start, names in schedule:
+        if isinstance(names, int):
+            names = ["first"] * names if names > 0 else []
+        stages.append((start, ["every"] if names is None else names))
+    check_shard_stages(stages)
 
 
 def _check_labelled(name: str, shard: str) -> None:

@@ -80,6 +80,19 @@ def test_each_stage_draws_only_its_categories_from_its_step_on(world):
     ] * 2
 
 
+def test_a_number_is_the_first_training_categories(world):
+    dm = _dm(world, train_categories=["mug", "car", "chair"], category_schedule=[[0, 1], [4, 2]])
+    batches = iter(dm.train_dataloader())
+    assert set().union(*_categories(itertools.islice(batches, 6))) == {"mug"}
+    dm.set_global_step(4)
+    assert set().union(*_categories(itertools.islice(batches, 12))[2:]) == {"mug", "car"}
+    # Without train_categories: the order of the categories' first shards (here by name).
+    dm = _dm(world, category_schedule=[[0, 2], [4, 9]])
+    batches = iter(dm.train_dataloader())
+    assert set().union(*_categories(itertools.islice(batches, 6))) == {"car", "chair"}
+    assert dm._shard_stages()[1][1] == dm._shards["train"]  # 9 >= 3: every category
+
+
 def test_the_step_reaches_the_stage_in_a_loader_worker(world):
     dm = _dm(world, num_workers=1, category_schedule=[[0, ["car"]], [1, ["mug"]]])
     batches = iter(dm.train_dataloader())
@@ -123,6 +136,7 @@ def test_staged_draws_are_resampled_shards_draws_within_a_stage():
         ([[10, ["car"]]], "first stage must start at step 0"),
         ([[0, ["car"]], [0, ["mug"]]], "must increase"),
         ([[0, ["car"]], [5, []]], "step 5 is empty"),
+        ([[0, 0]], "step 0 is empty"),
     ],
 )
 def test_bad_schedules_are_refused_at_construction(world, schedule, message):
