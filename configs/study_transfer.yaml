@@ -14,6 +14,16 @@ base: study.yaml
 
 data:
   init_args:
+    # The world's training categories in its order (families interleaved); the scale and
+    # single-category rows replace the list with its first n or one of them.
+    train_categories: [car, chair, mug, table, airplane, bus, armchair, kettle, bottle, bench,
+                       truck, sofa, teapot, desk, helicopter, can, pail, office_chair,
+                       coffee_table, cabinet, drone, lamp]
+    # A curriculum: the first 10 training categories until step 2000, then all of them (a no-op
+    # for rows of at most 10 categories, whose stream is the same either way).
+    category_schedule:
+      - [0, 10]
+      - [2000, null]
     train_shards: data/synthetic_transfer/train-*.tar
     val_shards: data/synthetic_transfer/val-*.tar              # 7 held-out instances per category
     # The convention mapping: each category's first shard, its first 8 training sequences.
