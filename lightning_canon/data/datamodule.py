@@ -468,22 +468,22 @@ class SequenceGroupDataModule(L.LightningDataModule):
         from lightning_canon.data.synthetic import category_of_shard
 
         shards = self._resolved("train")
+        category_shards(shards, [], "train_shards", every=False)  # one category per shard
         order = self.train_categories or list(dict.fromkeys(map(category_of_shard, shards)))
         stages = []
         for start, names in self.category_schedule:
-            if isinstance(names, int):
+            if names is None:
+                names = order
+            elif isinstance(names, int):
                 names = order[:names]
-            if names is None or len(set(names)) == len(order):
-                stages.append((start, shards))
-                continue
-            if self.train_categories is not None:
-                outside = [c for c in names if c not in self.train_categories]
-                if outside:
-                    raise ValueError(
-                        f"category_schedule: {', '.join(outside)} at step {start} "
-                        "not in train_categories"
-                    )
-            stages.append((start, category_shards(shards, names, "train_shards")))
+            outside = [c for c in names if c not in order]
+            if outside:
+                raise ValueError(
+                    f"category_schedule: {', '.join(outside)} at step {start} is not a "
+                    f"training category ({', '.join(order)})"
+                )
+            whole = set(names) == set(order)
+            stages.append((start, shards if whole else category_shards(shards, names)))
         return stages
 
     def eval_dataloader(

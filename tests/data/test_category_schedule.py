@@ -58,6 +58,15 @@ def _dm(out, num_workers=0, **kw):
     return dm
 
 
+def _dm_mixed(out):
+    mixed = out / "mixed"
+    if not mixed.exists():
+        generate_dataset(
+            mixed, sequences=3, frames_per_sequence=2, image_size=32, seed=0, progress=False
+        )
+    return _dm(mixed, category_schedule=[[0, 1]])
+
+
 def _categories(batches):
     return [set(batch[schema.BATCH_CATEGORY]) for batch in batches]
 
@@ -146,11 +155,14 @@ def test_bad_schedules_are_refused_at_construction(world, schedule, message):
 
 def test_categories_outside_the_training_set_or_without_shards_are_refused(world):
     dm = _dm(world, train_categories=["car", "mug"], category_schedule=[[0, ["chair"]]])
-    with pytest.raises(ValueError, match="chair at step 0 not in train_categories"):
+    with pytest.raises(ValueError, match=r"chair at step 0 is not a training category \(car, mug"):
         dm.train_dataloader()
-    dm = _dm(world, category_schedule=[[0, ["bowl"]]])
-    with pytest.raises(ValueError, match="hold no shard of bowl"):
+    dm = _dm(world, category_schedule=[[0, ["car"]], [4, ["car", "bowl"]]])
+    with pytest.raises(ValueError, match="bowl at step 4 is not a training category"):
         dm.train_dataloader()
+    mixed = _dm_mixed(world)
+    with pytest.raises(ValueError, match="one category per shard"):
+        mixed.train_dataloader()
     with pytest.raises(ValueError, match='needs train_sampling: "resampled"'):
         _dm(world, train_sampling="passes", category_schedule=[[0, None]])
 
