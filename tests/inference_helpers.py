@@ -132,3 +132,24 @@ def make_shards(
         progress=False,
     )
     return Path(folder)
+
+
+def make_category_shards(folder: Path, categories: list[str], sequences: int) -> Path:
+    """A tiny transfer world of ``categories``, its train and val splits written one category
+    per shard (two sequences per shard, 32 px, two views), the held-out ones mixed."""
+    from lightning_canon.data.synthetic import generate_dataset
+
+    generate_dataset(
+        folder,
+        sequences=sequences,
+        frames_per_sequence=2,
+        image_size=32,
+        seed=0,
+        world="transfer",
+        categories=categories,
+        val_fraction=0.3,
+        shard_size=2,
+        shard_by_category=True,
+        progress=False,
+    )
+    return Path(folder)

@@ -8,6 +8,8 @@ the stream without a schedule.
 from __future__ import annotations
 
 import itertools
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -19,24 +21,14 @@ from lightning_canon.data.datamodule import SequenceGroupDataModule
 from lightning_canon.data.pipeline import _staged_shards, check_shard_stages
 from lightning_canon.data.synthetic import generate_dataset
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import inference_helpers  # noqa: E402
+
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     out = tmp_path_factory.mktemp("schedule")
-    generate_dataset(
-        out,
-        sequences=18,
-        frames_per_sequence=2,
-        image_size=32,
-        seed=0,
-        world="transfer",
-        categories=["car", "mug", "chair", "van"],
-        val_fraction=0.3,
-        shard_size=2,
-        shard_by_category=True,
-        progress=False,
-    )
-    return out
+    return inference_helpers.make_category_shards(out, ["car", "mug", "chair", "van"], sequences=18)
 
 
 def _dm(out, num_workers=0, **kw):

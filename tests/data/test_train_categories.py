@@ -3,30 +3,23 @@ shards of those categories (written one category per shard); the held-out set st
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import pytest
 
 from lightning_canon.data import schema
 from lightning_canon.data.datamodule import SequenceGroupDataModule, category_shards
 from lightning_canon.data.synthetic import generate_dataset
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import inference_helpers  # noqa: E402
+
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     out = tmp_path_factory.mktemp("by_category")
-    generate_dataset(
-        out,
-        sequences=12,
-        frames_per_sequence=2,
-        image_size=32,
-        seed=0,
-        world="transfer",
-        categories=["car", "mug", "van"],
-        val_fraction=0.3,
-        shard_size=2,
-        shard_by_category=True,
-        progress=False,
-    )
-    return out
+    return inference_helpers.make_category_shards(out, ["car", "mug", "van"], sequences=12)
 
 
 def _dm(out, **kw):
