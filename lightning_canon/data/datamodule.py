@@ -611,9 +611,11 @@ def check_category_schedule(schedule: list[tuple[int, list[str] | int | None]]) 
     do not increase, or names no category in a stage (an empty list, or a number below 1)."""
     stages = []
     for start, names in schedule:
-        if isinstance(names, int):
-            names = ["first"] * names if names > 0 else []
-        stages.append((start, ["every"] if names is None else names))
+        if names is None:  # every training category: never empty
+            names = range(1)
+        elif isinstance(names, int):  # the first n: empty below 1
+            names = range(max(names, 0))
+        stages.append((start, names))
     check_shard_stages(stages)
 
 

@@ -55,7 +55,7 @@ import os
 import random
 import warnings
 from collections.abc import Callable, Iterator, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -64,6 +64,9 @@ from torch.utils.data import IterableDataset
 
 from lightning_canon.data import schema, storage
 from lightning_canon.data.manifest import ManifestWarning, check_shards
+
+if TYPE_CHECKING:
+    from lightning_canon.data.augment import SharedStep
 
 __all__ = [
     "SKIP_KINDS",
@@ -396,7 +399,7 @@ class GroupStream(IterableDataset):
         rank: int | None = None,
         world_size: int | None = None,
         shard_stages: Sequence[tuple[int, Sequence[str]]] | None = None,
-        step: Any = None,
+        step: SharedStep | None = None,
     ) -> None:
         super().__init__()
         if not shards:
@@ -611,7 +614,7 @@ class GroupStream(IterableDataset):
             yield batch
 
 
-def check_shard_stages(stages: Sequence[tuple[int, Sequence[str]]]) -> None:
+def check_shard_stages(stages: Sequence[tuple[int, Sequence[Any]]]) -> None:
     """Refuse a curriculum that is empty, does not start at step 0, has steps that do not
     increase, or a stage without shards."""
     if not stages:
@@ -627,7 +630,7 @@ def check_shard_stages(stages: Sequence[tuple[int, Sequence[str]]]) -> None:
 
 
 def _staged_shards(
-    stages: Sequence[tuple[int, Sequence[str]]], step: Any, seed: int, worker_seed: int
+    stages: Sequence[tuple[int, Sequence[str]]], step: SharedStep, seed: int, worker_seed: int
 ) -> Iterator[dict]:
     """Endless shard draws with replacement from the stage that ``step.get()`` has reached.
 
