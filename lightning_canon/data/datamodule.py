@@ -47,6 +47,7 @@ from lightning_canon.data.pipeline import (
     Example,
     GroupStream,
     SkipCounter,
+    StageError,
     check_shard_stages,
     expand_shards,
     single_threaded_opencv,
@@ -316,7 +317,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
         if self.category_schedule is not None:
             check_category_schedule(self.category_schedule)
             if train_sampling != "resampled":
-                raise ValueError('category_schedule needs train_sampling: "resampled"')
+                raise StageError('category_schedule needs train_sampling: "resampled"')
         # Shared with the workers; must exist before any DataLoader starts its workers.
         self._global_step = SharedStep(0)
         self._skip_counter = SkipCounter()
@@ -478,7 +479,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
                 names = order[:names]
             outside = [c for c in names if c not in order]
             if outside:
-                raise ValueError(
+                raise StageError(
                     f"category_schedule: {', '.join(outside)} at step {start} is not a "
                     f"training category ({', '.join(order)})"
                 )
@@ -607,8 +608,9 @@ def category_shards(
 
 
 def check_category_schedule(schedule: list[tuple[int, list[str] | int | None]]) -> None:
-    """Refuse a ``category_schedule`` that is empty, does not start at step 0, has steps that
-    do not increase, or names no category in a stage (an empty list, or a number below 1)."""
+    """Refuse (:class:`~lightning_canon.data.pipeline.StageError`) a ``category_schedule``
+    that is empty, does not start at step 0, has steps that do not increase, or names no
+    category in a stage (an empty list, or a number below 1)."""
     stages = []
     for start, names in schedule:
         if names is None:  # every training category: never empty
@@ -616,7 +618,10 @@ def check_category_schedule(schedule: list[tuple[int, list[str] | int | None]]) 
         elif isinstance(names, int):  # the first n: empty below 1
             names = range(max(names, 0))
         stages.append((start, names))
-    check_shard_stages(stages)
+    try:
+        check_shard_stages(stages)
+    except StageError as exn:
+        raise StageError(f"category_schedule: {exn}") from None
 
 
 def _check_labelled(name: str, shard: str) -> None:

@@ -71,6 +71,7 @@ if TYPE_CHECKING:
 __all__ = [
     "SKIP_KINDS",
     "CorruptSampleWarning",
+    "StageError",
     "GroupStream",
     "SkipCounter",
     "check_shard_stages",
@@ -405,7 +406,10 @@ class GroupStream(IterableDataset):
         if not shards:
             raise ValueError("GroupStream needs at least one shard")
         if shard_stages is not None:
-            check_shard_stages(shard_stages)
+            try:
+                check_shard_stages(shard_stages)
+            except StageError as exn:
+                raise StageError(f"shard_stages: {exn}") from None
             if not (resampled and replacement):
                 raise ValueError("shard_stages needs the resampled stream with replacement")
             if step is None:
@@ -614,19 +618,23 @@ class GroupStream(IterableDataset):
             yield batch
 
 
+class StageError(ValueError):
+    """A curriculum of stages that cannot run (``train.py``: one line, exit 2)."""
+
+
 def check_shard_stages(stages: Sequence[tuple[int, Sequence[Any]]]) -> None:
-    """Refuse a curriculum that is empty, does not start at step 0, has steps that do not
-    increase, or a stage without shards."""
+    """Refuse (:class:`StageError`) a curriculum that is empty, does not start at step 0, has
+    steps that do not increase, or a stage without shards."""
     if not stages:
-        raise ValueError("shard_stages needs at least one stage")
+        raise StageError("needs at least one stage")
     starts = [int(start) for start, _ in stages]
     if starts[0] != 0:
-        raise ValueError(f"the first stage must start at step 0, got {starts[0]}")
+        raise StageError(f"the first stage must start at step 0, got {starts[0]}")
     if any(b <= a for a, b in itertools.pairwise(starts)):
-        raise ValueError(f"stage start steps must increase, got {starts}")
+        raise StageError(f"stage start steps must increase, got {starts}")
     for start, shards in stages:
         if not shards:
-            raise ValueError(f"the stage starting at step {start} is empty")
+            raise StageError(f"the stage starting at step {start} is empty")
 
 
 def _staged_shards(

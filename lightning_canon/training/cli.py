@@ -231,10 +231,10 @@ def run(args: Sequence[str] | None = None) -> int:
     """``train.py``'s entry point: :func:`main`, with user errors as one line and exit code 2.
 
     A dataset folder that disagrees with its manifest, a shard pattern or file that does not
-    exist and backbone weights that cannot be used are user mistakes found once the run
-    starts, and an interpolation OmegaConf cannot resolve (``${eval:...}``) one found when the
-    config is parsed, or a config file that is not UTF-8 text; they end it with one ``error:``
-    line on stderr, no traceback.
+    exist, a curriculum that cannot run (``data.category_schedule``) and backbone weights that
+    cannot be used are user mistakes found once the run starts, and an interpolation OmegaConf
+    cannot resolve (``${eval:...}``) one found when the config is parsed, or a config file
+    that is not UTF-8 text; they end it with one ``error:`` line on stderr, no traceback.
 
     Returns:
         The exit code (0 done, 2 bad input or a usage error).
@@ -242,10 +242,12 @@ def run(args: Sequence[str] | None = None) -> int:
     from omegaconf.errors import OmegaConfBaseException
 
     from lightning_canon.data.manifest import ManifestError
+    from lightning_canon.data.pipeline import StageError
     from lightning_canon.models.backbone import WeightsError
 
     user_errors = (
         ManifestError,
+        StageError,
         FileNotFoundError,
         UnicodeDecodeError,
         WeightsError,

@@ -161,3 +161,15 @@ def test_categories_outside_the_training_set_or_without_shards_are_refused(world
 
 def test_check_shard_stages_accepts_a_good_curriculum():
     check_shard_stages([(0, ["a"]), (10, ["a", "b"]), (20, ["a", "b", "c"])])
+
+
+def test_train_py_refuses_a_bad_schedule_with_one_line_and_exit_2(capsys):
+    from lightning_canon.training.cli import run
+
+    code = run(
+        ["fit", "--config", "configs/demo.yaml", "--data.init_args.category_schedule", "[[5, 3]]"]
+    )
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == "error: category_schedule: the first stage must start at step 0, got 5"
+    assert not any("Traceback" in line for line in err)
