@@ -6,11 +6,15 @@
 #   python -m lightning_canon.sweep --base configs/study_transfer.yaml --grid configs/scale/ \
 #       --out results/transfer --eval-limit 200 --mapping-limit 200
 #
-# PER-ROW BUDGET: max_steps 2800, as in study.yaml, whatever the number of categories; the last
+# PER-ROW BUDGET: max_steps 2800 (the demo's), whatever the number of categories; the last
 # checkpoint is evaluated. Generates data/synthetic_transfer/ once: 2700 sequences (100 per
 # category) x 8 views at 96 px; the training categories' train and val splits one category per
 # shard (train_categories picks files), held-out categories mixed. Measured: docs/study.md.
 base: study.yaml
+
+trainer:
+  max_steps: 2800
+  check_val_every_n_epoch: 7        # the frame check at 2800
 
 data:
   init_args:
@@ -19,11 +23,13 @@ data:
     train_categories: [car, chair, mug, table, airplane, bus, armchair, kettle, bottle, bench,
                        truck, sofa, teapot, desk, helicopter, can, pail, office_chair,
                        coffee_table, cabinet, drone, lamp]
-    # A curriculum: the first 10 training categories until step 2000, then all of them (a no-op
-    # for rows of at most 10 categories, whose stream is the same either way).
+    # A curriculum: the first 10 training categories until step 1600, the first 16 until step
+    # 2200, then all of them (a no-op for rows of at most 10 categories, whose stream is the
+    # same either way).
     category_schedule:
       - [0, 10]
-      - [2000, null]
+      - [1600, 16]
+      - [2200, null]
     train_shards: data/synthetic_transfer/train-*.tar
     val_shards: data/synthetic_transfer/val-*.tar              # 7 held-out instances per category
     # The convention mapping: each category's first shard, its first 8 training sequences.

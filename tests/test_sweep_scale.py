@@ -46,8 +46,9 @@ def test_scale_rows_train_on_the_first_categories_and_single_rows_on_one():
     study = sweep._load_yaml(REPO / BASE)["data"]["init_args"]
     assert study["synthetic"]["world"] == "transfer" and study["synthetic"]["shard_by_category"]
     assert study["train_categories"] == list(TRAINING)  # the full row, in the world's order
-    # The curriculum: the first 10 categories, then all; rows of at most 10 are unchanged by it.
-    assert study["category_schedule"] == [[0, 10], [2000, None]]
+    # The curriculum: the first 10 categories, then 16, then all; rows of at most 10 are
+    # unchanged by it.
+    assert study["category_schedule"] == [[0, 10], [1600, 16], [2200, None]]
 
 
 def test_dry_run_lists_the_scale_and_control_rows(tmp_path, monkeypatch, capsys):
