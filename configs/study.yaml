@@ -5,8 +5,9 @@
 #
 # Budget: 8 distinct trainings (full, 5 ablations, mesh n=10 and n=14; mesh n=6 is this file's
 # own mesh, the "full" row) must fit in 90 minutes on 2 shared CPU cores. PER-ROW BUDGET:
-# the base's max_steps 2800 (a fixed step count, not a wall-clock limit: rows with fewer views
-# per step, K=2 and K=1, finish sooner), then the last checkpoint is evaluated; no checkpoint is picked by
+# max_steps 3200, the demo's 2800 and 400 more (a fixed step count, not a wall-clock limit:
+# rows with fewer views per step, K=2 and K=1, finish sooner), then the last checkpoint is
+# evaluated; no checkpoint is picked by
 # a validation score, which would tune on the split the study reports. The network, mesh and
 # world are those of configs/base.yaml, as in the demo (BatchNorm CNN, cube n=6 with M=152,
 # alignment from step 200, 1600 sequences x 8 views), in its own folder: generates
@@ -14,8 +15,8 @@
 base: base.yaml
 
 trainer:
-  check_val_every_n_epoch: 7        # the base's epochs of 400 steps: the frame check at 2800
-                                    # (same data stream as the demo: full at seed 0 is the demo)
+  max_steps: 3200                   # the demo's 2800 and 400 more (docs/study.md)
+  check_val_every_n_epoch: 8        # the base's epochs of 400 steps: the frame check at 3200
   enable_progress_bar: false        # rows run as subprocesses logging to a file
   enable_model_summary: false
   plugins: null

@@ -75,7 +75,7 @@ PINNED = {
         "data": ("data/synthetic_demo/train-*.tar", 64, 256, 1, 3200, 100000, False, 160),
     },
     "study.yaml": {
-        "trainer": ("cpu", 1, "bf16-mixed", 2800, -1, 7, False, ["study"], 5),
+        "trainer": ("cpu", 1, "bf16-mixed", 3200, -1, 8, False, ["study"], 5),
         "model": ("ConvBackbone", "batch", 32, 0, 6, 200, 4e-3, 20, True, "argmax"),
         "data": ("data/synthetic_study/train-*.tar", 64, 256, 1, 3200, 100000, False, 160),
     },

@@ -32,7 +32,7 @@ parameters:
   seed_everything:                       # every row at three seeds, as --seeds 0,1,2
     values: [0, 1, 2]
   trainer.max_steps:
-    value: 2800
+    value: 3200                          # configs/study.yaml's budget
 command:
   - ${env}
   - python
