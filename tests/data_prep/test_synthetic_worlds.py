@@ -1,11 +1,15 @@
 """The synthetic worlds: the demo world unchanged, the transfer world's categories, per-category
 shards.
 
-The demo world's reference hashes were recorded from the generator before the transfer world
-existed (main at 74cb6e0): the same arguments must still give the same bytes, so that the demo
-and study configs keep the shards they were measured on. The hashes cover the encoded samples
-(JPEG and PNG bytes included), so a different OpenCV or numpy build could also change them; on
-this project's environment a mismatch means the world changed.
+The demo world's reference hashes were first recorded from the generator before the transfer
+world existed (main at 74cb6e0): the same arguments must still give the same bytes, so that the
+demo and study configs keep the shards they were measured on. The hashes cover the encoded
+samples (JPEG and PNG bytes included) and the meshes' arrays, so the libraries that build and
+encode them can change them too: with numpy 2.4.6, trimesh 5.2.5, Pillow 13.0.0 and OpenCV
+5.1.0 (2026-12-21) the table's sequences and the meshes hash differently while the car's and
+the airplane's do not, and the demo trained on the world generated there reproduced its
+recorded validation numbers to the last digit; the hashes below are that environment's. On a
+fixed environment a mismatch means the world changed.
 """
 
 from __future__ import annotations
@@ -38,16 +42,16 @@ REPO = Path(__file__).resolve().parents[2]
 TRANSFER = procedural.WORLDS["transfer"]
 DEMO = procedural.WORLDS["demo"]
 
-# Recorded from the generator before the transfer world existed (module docstring).
-TINY_DEMO_SHARDS = "8f9384e7510edd8602bbd48b41e1f9dba88b466f3838e7f96d817d423e1596f3"
+# Recorded from the generator (module docstring).
+TINY_DEMO_SHARDS = "c6a6f6441ff953107795488a22064745af6f1acabd399eb903692c1672395e42"
 STUDY_PLAN = "48aaa5d53821889ac637c1803f0bf2263e1118b630f129b727e1c048edb8954f"
 STUDY_SEQUENCES = {
     0: "0bb4f56e54793e3275cea069656333503a8c00eb06565c8d04ef65eead89d59c",
     5: "c1f5989b48d530f426cc7f81be099c57aac73c478f856cf754b0b58068f8909a",
-    9: "c4e39a1873597e5c0db88903dcdd415c68cb838973835bad902ba63edd21bdcc",
-    1599: "4cb80a58fe947a679386cb059e3c5638f36213c43ffa50fe1c80279d2a917e91",
+    9: "7b1bf2c9099ff98a1685f85aa7c3624482f8a5503645ad1f5eb4c77da81242e9",
+    1599: "9aab6bdbe8700716d830f6d317651ca9de160799eb1cc36d319f6eddd667f051",
 }
-DEMO_MESHES = "fda1bb5ac45d9ac2dfd46bbf569bbfc8461da6ae85bbcdbe2cfc38696196f144"
+DEMO_MESHES = "01179457ff005301d4b61da4490aec27d0c25c137488bdfcd2caf876a6ccdfdd"
 
 
 def _shards_hash(out: Path, manifest: dict) -> str:
