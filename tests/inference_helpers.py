@@ -153,3 +153,25 @@ def make_category_shards(folder: Path, categories: list[str], sequences: int) ->
         progress=False,
     )
     return Path(folder)
+
+
+def category_datamodule(folder: Path, stage: str | None = None, **overrides):
+    """A ``SequenceGroupDataModule`` of two-view groups, two per batch, over a
+    :func:`make_category_shards` world (train, val and mapping from its shards), set up for
+    ``stage``; ``overrides`` are further or replacing constructor arguments."""
+    from lightning_canon.data.datamodule import SequenceGroupDataModule
+
+    args = dict(
+        train_shards=f"{folder}/train-*.tar",
+        val_shards=f"{folder}/val-*.tar",
+        mapping_shards=f"{folder}/train-*.tar",
+        views_per_group=2,
+        groups_per_batch=2,
+        crop_size=32,
+        num_points=20,
+        num_workers=0,
+        shuffle_buffer=2,
+    )
+    dm = SequenceGroupDataModule(**{**args, **overrides})
+    dm.setup(stage)
+    return dm

@@ -17,7 +17,6 @@ import webdataset as wds
 
 from lightning_canon.data import schema
 from lightning_canon.data.augment import SharedStep
-from lightning_canon.data.datamodule import SequenceGroupDataModule
 from lightning_canon.data.pipeline import _staged_shards, check_shard_stages
 from lightning_canon.data.synthetic import generate_dataset
 
@@ -31,23 +30,10 @@ def world(tmp_path_factory):
     return inference_helpers.make_category_shards(out, ["car", "mug", "chair", "van"], sequences=18)
 
 
-def _dm(out, num_workers=0, **kw):
-    dm = SequenceGroupDataModule(
-        train_shards=f"{out}/train-*.tar",
-        val_shards=f"{out}/val-*.tar",
-        mapping_shards=f"{out}/train-*.tar",
-        views_per_group=2,
-        groups_per_batch=2,
-        crop_size=32,
-        num_points=20,
-        num_workers=num_workers,
-        shuffle_buffer=2,
-        epoch_groups=64,
-        photometric_aug=False,
-        **kw,
+def _dm(out, **kw):
+    return inference_helpers.category_datamodule(
+        out, "fit", epoch_groups=64, photometric_aug=False, **kw
     )
-    dm.setup("fit")
-    return dm
 
 
 def _dm_mixed(out):

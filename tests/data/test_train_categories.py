@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from lightning_canon.data import schema
-from lightning_canon.data.datamodule import SequenceGroupDataModule, category_shards
+from lightning_canon.data.datamodule import category_shards
 from lightning_canon.data.synthetic import generate_dataset
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -23,22 +23,9 @@ def world(tmp_path_factory):
 
 
 def _dm(out, **kw):
-    dm = SequenceGroupDataModule(
-        train_shards=f"{out}/train-*.tar",
-        val_shards=f"{out}/val-*.tar",
-        mapping_shards=f"{out}/train-*.tar",
-        heldout_shards=f"{out}/heldout-*.tar",
-        views_per_group=2,
-        groups_per_batch=2,
-        crop_size=32,
-        num_points=20,
-        num_workers=0,
-        shuffle_buffer=2,
-        epoch_groups=4,
-        **kw,
+    return inference_helpers.category_datamodule(
+        out, heldout_shards=f"{out}/heldout-*.tar", epoch_groups=4, **kw
     )
-    dm.setup()
-    return dm
 
 
 def _categories(loader):
