@@ -9,11 +9,10 @@ time however loaded the machine):
 
 - ``network``: ``net(images, vertices)`` forward, then backward from the two outputs with fixed
   upstream gradients (the loss's own backward is in ``labels_loss``);
-- ``alignment``: ``aligner(...)`` (correspondence statistics + batched RANSAC Wahba), given
-  the step's log-softmax and its exponential (computed once, shared with the loss, and timed
-  in ``labels_loss``);
+- ``alignment``: ``aligner(...)`` (matched directions + batched RANSAC Wahba), given the
+  step's softmax summary (computed once, shared with the loss, and timed in ``labels_loss``);
 - ``rasterize``: the two renders of the step (SfM cameras, aligned cameras);
-- ``labels_loss``: the shared log-softmax and softmax, ``nearest_vertex`` labels,
+- ``labels_loss``: the shared softmax summary, ``nearest_vertex`` labels,
   correspondence CE and mask loss, forward and backward down to the network outputs;
 - ``optimizer``: gradient clipping and one step of the module's AdamW (``make_optimizer``);
 - ``data_wait``: wall time the step blocks in ``next(loader)`` while a real loop of full steps
@@ -236,7 +235,7 @@ def step_parts(
     from lightning_canon.data import schema
     from lightning_canon.geometry.mesh import nearest_vertex
     from lightning_canon.geometry.pnp import feature_grid_intrinsics
-    from lightning_canon.losses import correspondence_loss, mask_loss, tempered_softmax
+    from lightning_canon.losses import correspondence_loss, mask_loss, softmax_summary
     from lightning_canon.training.alignment import aligned_cameras, valid_on_grid
 
     autocast = autocast or autocast_of(None)
@@ -252,9 +251,8 @@ def step_parts(
     R_cam_seq = batch[schema.BATCH_R].float()
     t = batch[schema.BATCH_T].flatten(0, 1).float()
     seq = module._render(K_feat, R_cam_seq.flatten(0, 1), t, (h, w))
-    # The step computes one log-softmax and its exponential, for the loss (timed there) and
-    # the alignment.
-    log_p, p = tempered_softmax(cos, module.tau)
+    # The step computes one softmax summary, for the loss (timed there) and the alignment.
+    summary = softmax_summary(cos, module.tau, module.vertices)
 
     def alignment():
         # A step past the aligner's start_step: the steady state, RANSAC included.
@@ -265,8 +263,7 @@ def step_parts(
             seq.points.view(B, V, h, w, 3),
             (seq.mask & valid).view(B, V, h, w),
             step=module.aligner.start_step,
-            log_probs=log_p.view(B, V, M, h, w),
-            probs=p.view(B, V, M, h, w),
+            summary=summary,
         )
 
     align = alignment()
@@ -284,10 +281,8 @@ def step_parts(
         supervised = cube.mask & valid
         cos_leaf = cos.detach().requires_grad_()
         mask_leaf = out["mask_logits"].detach().requires_grad_()
-        log_probs, probs = tempered_softmax(cos_leaf, module.tau)
-        corr = correspondence_loss(
-            cos_leaf, labels, supervised, module.tau, log_probs=log_probs, probs=probs
-        )
+        shared = softmax_summary(cos_leaf, module.tau, module.vertices)
+        corr = correspondence_loss(cos_leaf, labels, supervised, module.tau, summary=shared)
         msk = mask_loss(
             mask_leaf,
             cube.mask,

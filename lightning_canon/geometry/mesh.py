@@ -21,6 +21,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from lightning_canon import kernels
+
 __all__ = [
     "Mesh",
     "build_canonical_mesh",
@@ -285,6 +287,8 @@ def nearest_vertex(points: Tensor, vertices: Tensor) -> Tensor:
         raise ValueError(f"vertices must have shape (M, 3), got {tuple(vertices.shape)}")
     dtype = torch.promote_types(points.dtype, vertices.dtype)
     directions = torch.nn.functional.normalize(vertices.to(points.device, dtype), dim=-1)
+    if dtype == torch.float32 and kernels.available(points):
+        return kernels.nearest_direction(points, directions)  # one compiled pass on the CPU
     flat = points.reshape(-1, 3).to(dtype)  # (N, 3)
     out = torch.zeros(flat.shape[0], dtype=torch.int64, device=flat.device)
     # Only non-zero points are scored: rendered labels are zero off the object (often half

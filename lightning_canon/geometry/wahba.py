@@ -23,6 +23,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from lightning_canon import kernels
+
 __all__ = [
     "KabschResult",
     "RansacWahbaResult",
@@ -336,6 +338,14 @@ def _prepare_directions(src: Tensor, dst: Tensor, weights: Tensor) -> tuple[Tens
     return pairs, w, valid
 
 
+def _uniform_draws(
+    weights: Tensor, iterations: int, sample_size: int, generator: torch.Generator | None
+) -> Tensor:
+    """The (G, I, S) float64 uniform draws behind :func:`_sample_by_weight`."""
+    shape = (weights.shape[0], iterations, sample_size)
+    return torch.rand(shape, generator=generator, device=weights.device, dtype=torch.float64)
+
+
 def _sample_by_weight(
     weights: Tensor, iterations: int, sample_size: int, generator: torch.Generator | None
 ) -> Tensor:
@@ -356,12 +366,10 @@ def _sample_by_weight(
         (G, I, S) int64 indices. Groups with fewer than S positive weights repeat indices.
     """
     G, N = weights.shape
+    u = _uniform_draws(weights, iterations, sample_size, generator)
     w = weights.double()
     c_incl = w.cumsum(-1)  # (G, N)
     total = c_incl[:, -1:]  # (G, 1)
-    u = torch.rand(
-        (G, iterations, sample_size), generator=generator, device=w.device, dtype=torch.float64
-    )
     starts: list[Tensor] = []
     widths: list[Tensor] = []
     picks: list[Tensor] = []
@@ -461,7 +469,11 @@ def ransac_wahba(
        number of steps keeps it free of host syncs; once the inlier set stops changing the step
        is a fixed point, reported by ``converged``.
 
-    Scoring is the batched product ``(G, I, 9) @ (G, 9, N)`` giving all ``c_i``, as
+    On the CPU, for float32 input, the compiled kernels (:mod:`lightning_canon.kernels`) run
+    the same steps group by group in one call, from the same uniform draws, every rotation
+    (refits included) in closed form; the result agrees with the tensor version below to
+    float32 rounding. The tensor version: scoring is the batched product
+    ``(G, I, 9) @ (G, 9, N)`` giving all ``c_i``, as
     ``c_i(R) = <vec(R), vec(dst_i src_i^T)>``; on CPU it runs over fixed-size chunks of points
     of about 2^20 cosines (cache-sized), elsewhere in one product (G * I * N floats, 52 MB in
     fp32 for G=8, I=100, N=16384).
@@ -484,14 +496,28 @@ def ransac_wahba(
     with torch.autocast(device_type=src.device.type, enabled=False):
         G, N, _ = src.shape
         cos_thr = math.cos(math.radians(inlier_deg))
+        if (
+            src.dtype == torch.float32
+            and kernels.available(src)
+            and sample_size <= kernels.MAX_SAMPLE_SIZE
+        ):
+            # The same algorithm in compiled passes (CPU), group by group, every rotation
+            # solved in closed form, from the same uniform draws.
+            pairs, w, valid = kernels.direction_pairs(src, dst, weights)
+            u = _uniform_draws(w, iterations, sample_size, generator)
+            idx = kernels.sample_by_weight(w, u)
+            rtol = _default_rank_rtol(pairs.dtype)
+            R, ok, inliers, ratio, mean_cos, converged = kernels.ransac_wahba_groups(
+                pairs, w, valid, idx, cos_thr, refine_steps, rtol
+            )
+            return RansacWahbaResult(R, ratio, ok, inliers, mean_cos, converged)
         pairs, w, valid = _prepare_directions(src, dst, weights)  # (G, 9, N), (G, N), (G,)
+        # 1. hypotheses
+        idx = _sample_by_weight(w, iterations, sample_size, generator)  # (G, I, S)
         denom = w.sum(-1).clamp_min(torch.finfo(w.dtype).tiny)  # (G,) total weight
         positive = w > 0
         enough_points = positive.sum(-1) >= sample_size
         B_all = _weighted_pair_sum(pairs, w)  # (G, 9)
-
-        # 1. hypotheses
-        idx = _sample_by_weight(w, iterations, sample_size, generator)  # (G, I, S)
         flat_idx = idx.view(G, iterations * sample_size)
         sample_pairs = pairs.gather(2, flat_idx[:, None, :].expand(-1, 9, -1))  # (G, 9, I*S)
         sample_pairs = sample_pairs.view(G, 9, iterations, sample_size)

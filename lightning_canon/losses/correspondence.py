@@ -4,11 +4,15 @@ section 8)."""
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
-__all__ = ["correspondence_loss", "masked_image_mean", "tempered_softmax"]
+from lightning_canon import kernels
+from lightning_canon.geometry.vectors import normalize
+
+__all__ = ["SoftmaxSummary", "correspondence_loss", "masked_image_mean", "softmax_summary"]
 
 _LOG2_E = 1.0 / math.log(2.0)
 _LN_2 = math.log(2.0)
@@ -36,78 +40,144 @@ def masked_image_mean(values: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
     return mean, has
 
 
-@torch.no_grad()
-def tempered_softmax(cos_logits: Tensor, tau: float | Tensor) -> tuple[Tensor, Tensor]:
-    """``log_softmax_m(cos / tau)`` and ``softmax_m(cos / tau)`` over dim 1, in fp32, no graph.
+def _kernel_tau(logits: Tensor, tau: float | Tensor) -> float | None:
+    """``tau`` as a float when the compiled kernels take these logits, else None."""
+    if not kernels.available(logits):
+        return None
+    if isinstance(tau, Tensor) and tau.device.type != "cpu":
+        return None
+    return float(tau)
 
-    One exponential for both (``y = z - max_m z``, ``p = exp(y) / sum_m exp(y)``,
-    ``log p = y - log sum_m exp(y)``) instead of a log-softmax and a second ``exp``, taken in
-    base 2 (``exp(y) = 2^(y log2 e)``): torch's CPU ``exp2`` is about three times as fast as
-    its ``exp``, at a relative difference of a few float32 ulps.
+
+class SoftmaxSummary(NamedTuple):
+    """What the training step needs of ``p = softmax_m(cos / tau)`` at every pixel.
+
+    The loss, its gradient, the label accuracy and the alignment read only these per-pixel
+    numbers (and the logits). The compiled CPU path never stores the (B, M, h, w)
+    probabilities; the torch path keeps them (``probs``) for the gradient, which would
+    otherwise recompute them in several more passes.
+
+    Attributes:
+        max_logit: (B, h, w) float32 ``max_m cos_m``.
+        log_norm2: (B, h, w) float32 ``log2 sum_m 2^((cos_m - max_logit) log2(e) / tau)``, so
+            that ``log p_m = (cos_m - max_logit) / tau - log_norm2 ln 2``.
+        entropy: (B, h, w) float32 ``H(p) / log M``.
+        argmax: (B, h, w) int64 first vertex with the largest logit.
+        direction: (B, h, w, 3) float32 ``normalize(sum_m p_m normalize(V_m))`` when vertices
+            were given, else None.
+        probs: (B, M, h, w) float32 ``p`` (torch path), or None (compiled path).
+    """
+
+    max_logit: Tensor
+    log_norm2: Tensor
+    entropy: Tensor
+    argmax: Tensor
+    direction: Tensor | None
+    probs: Tensor | None = None
+
+
+def _first_argmax(x: Tensor, max_x: Tensor) -> Tensor:
+    """``x.argmax(dim=1)`` from its maximum, by an ``amax`` over descending vertex ranks.
+
+    On CPU a reduction to indices over the strided vertex axis costs several passes; the first
+    vertex reaching the maximum is the one of highest rank ``M - m`` among those equal to it
+    (exact in float32 up to 2^24 vertices). A pixel without any (a NaN) gets vertex 0.
+    """
+    M = x.shape[1]
+    shape = (1, M) + (1,) * (x.ndim - 2)
+    rank = torch.arange(M, 0, -1, dtype=torch.float32, device=x.device).view(shape)
+    best = torch.where(x == max_x.unsqueeze(1), rank, 0.0).amax(dim=1)
+    return torch.where(best > 0, M - best, 0.0).long()
+
+
+@torch.no_grad()
+def softmax_summary(
+    cos_logits: Tensor, tau: float | Tensor, vertices: Tensor | None = None
+) -> SoftmaxSummary:
+    """The :class:`SoftmaxSummary` of ``softmax_m(cos / tau)`` over dim 1, in float32, no graph.
+
+    On the CPU (float32 or bfloat16 logits) one compiled pass per block of pixels computes
+    everything (:mod:`lightning_canon.kernels`); elsewhere, or without a C compiler, torch
+    operations compute the same numbers, the exponentials in base 2 as the kernel does.
 
     Args:
         cos_logits: (B, M, ...) logits.
         tau: softmax temperature.
+        vertices: optional (M, 3) mesh vertices, for the expected direction.
 
     Returns:
-        ``(log_probs, probs)``, both (B, M, ...) float32.
+        A :class:`SoftmaxSummary` whose tensors have shape (B, ...).
     """
-    z = cos_logits.float() * (_LOG2_E / tau)  # base-2 logits
-    z.sub_(z.amax(dim=1, keepdim=True))
-    p = z.exp2()
-    total = p.sum(dim=1, keepdim=True)
-    p.div_(total)
-    return z.sub_(total.log2()).mul_(_LN_2), p
+    if cos_logits.ndim < 2:
+        raise ValueError(f"cos_logits must be (B, M, ...), got {tuple(cos_logits.shape)}")
+    M = cos_logits.shape[1]
+    directions = None
+    if vertices is not None:
+        if vertices.shape != (M, 3):
+            raise ValueError(
+                f"cos_logits has {M} vertices, vertices has shape {tuple(vertices.shape)}"
+            )
+        directions = torch.nn.functional.normalize(vertices.float(), dim=-1)
+    tau_f = _kernel_tau(cos_logits, tau)
+    if tau_f is not None:
+        max_logit, argmax, log_norm2, entropy, direction = kernels.softmax_summary(
+            cos_logits, _LOG2_E / tau_f, directions
+        )
+        if direction is not None:
+            direction = normalize(direction)
+        return SoftmaxSummary(max_logit, log_norm2, entropy, argmax, direction)
+    x = cos_logits.detach().float()
+    max_logit = x.amax(dim=1)
+    y = (x - max_logit[:, None]) * (_LOG2_E / tau)  # base-2 logits minus their maximum
+    e = y.exp2()
+    total = e.sum(dim=1)
+    log_norm2 = total.log2()
+    p = e.div_(total[:, None])
+    entropy = (log_norm2 - (p * y).sum(dim=1)) * (_LN_2 / math.log(M))
+    direction = None
+    if directions is not None:
+        # (3, M) @ (B, M, pixels): a product over the vertex axis in place.
+        d = torch.matmul(directions.T.to(p.device), p.flatten(2)).unflatten(-1, p.shape[2:])
+        direction = normalize(d, dim=1).movedim(1, -1)
+    argmax = _first_argmax(x, max_logit) if x.device.type == "cpu" else x.argmax(dim=1)
+    return SoftmaxSummary(max_logit, log_norm2, entropy, argmax, direction, p)
 
 
 class _TemperedCrossEntropy(torch.autograd.Function):
     """``-sum_u weight_u log_softmax_m(cos_u / tau)[target_u]`` with its analytic gradient.
 
-    The log-softmax (and its exponential) come in as values: the training step computes them
-    once, without a graph, and shares them with the alignment. The gradient with respect to
-    the logits is ``weight_u (p_u - onehot(target_u)) / tau``: one pass over the (B, M, h, w)
-    probabilities instead of the backward passes of gather, log-softmax and the division.
-    No gradient flows to ``tau``.
+    The softmax comes in summarised (:class:`SoftmaxSummary`, computed once without a graph
+    and shared with the alignment). The gradient with respect to the logits is
+    ``weight_u (p_u - onehot(target_u)) / tau``: one pass over the logits (compiled on the CPU)
+    instead of the backward passes of gather, log-softmax and the division. No gradient flows
+    to ``tau``.
     """
 
     @staticmethod
-    def forward(ctx, cos_logits, log_probs, probs, target, weight, tau):  # noqa: D102
-        picked = log_probs.gather(1, target[:, None])[:, 0]  # (B, h, w)
-        ctx.save_for_backward(log_probs if probs is None else probs, target, weight)
-        ctx.from_log = probs is None
+    def forward(ctx, cos_logits, max_logit, log_norm2, probs, target, weight, tau):  # noqa: D102
+        at_target = cos_logits.gather(1, target[:, None])[:, 0].float()  # (B, h, w)
+        picked = (at_target - max_logit) / tau - log_norm2 * _LN_2
+        ctx.save_for_backward(cos_logits, max_logit, log_norm2, probs, target, weight)
         ctx.tau = tau
-        ctx.dtype = cos_logits.dtype
         return -(weight * picked).sum()
 
     @staticmethod
     def backward(ctx, grad):  # noqa: D102
-        probs, target, weight = ctx.saved_tensors
-        if ctx.from_log:
-            probs = probs.exp()
-        scale = (grad * weight / ctx.tau)[:, None]  # (B, 1, h, w)
-        grad_logits = probs * scale
-        grad_logits.scatter_add_(1, target[:, None], -scale)
-        return grad_logits.to(ctx.dtype), None, None, None, None, None
-
-
-def _argmax_is_target(logits: Tensor, target: Tensor) -> Tensor:
-    """``logits.argmax(dim=1) == target`` per pixel, the first maximum winning as in argmax.
-
-    On CPU a reduction to indices over the vertex axis costs several passes; here the target
-    is the argmax exactly when it beats every other logit (the max over the logits with the
-    target's entry set to -inf, one copy and one ``amax``). Pixels where another logit equals
-    the target's (or anything is not finite) are decided by ``argmax`` over their own logits.
-    """
-    if logits.device.type != "cpu":
-        return logits.argmax(dim=1) == target
-    at_target = logits.gather(1, target[:, None])  # (B, 1, h, w)
-    others = logits.scatter(1, target[:, None], -torch.inf).amax(dim=1)  # (B, h, w)
-    hit = others < at_target[:, 0]
-    unsure = (others == at_target[:, 0]) | ~torch.isfinite(others + at_target[:, 0])
-    b, i, j = unsure.nonzero(as_tuple=True)
-    if b.numel() > 0:
-        hit[b, i, j] = logits[b, :, i, j].argmax(dim=-1) == target[b, i, j]
-    return hit
+        cos_logits, max_logit, log_norm2, probs, target, weight = ctx.saved_tensors
+        tau = ctx.tau
+        coef = grad * weight / tau  # (B, h, w)
+        tau_f = _kernel_tau(cos_logits, tau)
+        if tau_f is not None and probs is None:
+            grad_logits = kernels.softmax_ce_grad(
+                cos_logits, _LOG2_E / tau_f, max_logit, log_norm2, target, coef
+            )
+            return grad_logits, None, None, None, None, None, None
+        if probs is None:
+            y = (cos_logits.float() - max_logit[:, None]) * (_LOG2_E / tau) - log_norm2[:, None]
+            probs = y.exp2_()
+        grad_logits = probs * coef[:, None]
+        grad_logits.scatter_add_(1, target[:, None], -coef[:, None])
+        return grad_logits.to(cos_logits.dtype), None, None, None, None, None, None
 
 
 def correspondence_loss(
@@ -115,8 +185,7 @@ def correspondence_loss(
     target: Tensor,
     mask: Tensor,
     tau: float | Tensor,
-    log_probs: Tensor | None = None,
-    probs: Tensor | None = None,
+    summary: SoftmaxSummary | None = None,
 ) -> dict[str, Tensor]:
     """Per-pixel cross-entropy on ``softmax_m(cos / tau)`` against the rendered vertex labels.
 
@@ -124,7 +193,7 @@ def correspondence_loss(
     averaged per image over its supervised pixels (rendered cube visible AND valid crop
     content), then over the images with at least one such pixel. The gradient reaches
     ``cos_logits`` (analytically, ``(p - onehot) / tau`` per supervised pixel, weighted as in
-    the mean); ``log_probs`` and ``probs`` are read as values.
+    the mean).
 
     Args:
         cos_logits: (B, M, h, w) cosine logits in [-1, 1] (any float dtype; computed in fp32).
@@ -132,10 +201,8 @@ def correspondence_loss(
             point under the aligned camera); ignored where ``mask`` is False.
         mask: (B, h, w) bool supervised pixels.
         tau: softmax temperature.
-        log_probs: ``log_softmax_m(cos / tau)`` in fp32 when the caller computed it already
-            (the training step shares it with the alignment).
-        probs: its exponential ``softmax_m(cos / tau)``, likewise (computed in the backward
-            pass otherwise).
+        summary: :func:`softmax_summary` of these logits at this ``tau`` when the caller has
+            it already (the training step shares it with the alignment); computed otherwise.
 
     Returns:
         dict: ``corr_ce`` (the loss term), ``label_acc`` (argmax == target over the same
@@ -148,14 +215,13 @@ def correspondence_loss(
         raise ValueError(
             f"target and mask must be {(B, h, w)}, got {tuple(target.shape)}, {tuple(mask.shape)}"
         )
-    for name, value in (("log_probs", log_probs), ("probs", probs)):
-        if value is not None and value.shape != cos_logits.shape:
-            raise ValueError(
-                f"{name} {tuple(value.shape)} and cos_logits {tuple(cos_logits.shape)} differ"
-            )
+    if summary is None:
+        summary = softmax_summary(cos_logits, tau)
+    elif summary.max_logit.shape != (B, h, w):
+        raise ValueError(
+            f"summary is of shape {tuple(summary.max_logit.shape)}, the logits' pixels {(B, h, w)}"
+        )
     with torch.no_grad():
-        if log_probs is None:
-            log_probs, probs = tempered_softmax(cos_logits, tau)
         # masked_image_mean as per-pixel weights: mask / (pixels of the image * images).
         m = mask.float()
         count = m.flatten(1).sum(dim=1)  # (B,)
@@ -164,15 +230,14 @@ def correspondence_loss(
         safe_target = torch.where(mask, target, torch.zeros_like(target))
     corr_ce = _TemperedCrossEntropy.apply(
         cos_logits,
-        log_probs.detach().float(),
-        None if probs is None else probs.detach().float(),
+        summary.max_logit,
+        summary.log_norm2,
+        summary.probs,
         safe_target,
         weight,
         tau.detach() if isinstance(tau, Tensor) else tau,
     )
     with torch.no_grad():
-        # The log-probabilities rank the vertices as the logits do, and are float32 (the
-        # logits are often bf16, whose scatter and max are several times slower on CPU).
-        hit = _argmax_is_target(log_probs, safe_target).float()  # (B, h, w)
+        hit = (summary.argmax == safe_target).float()  # (B, h, w)
         label_acc, _ = masked_image_mean(hit, mask)
     return {"corr_ce": corr_ce, "label_acc": label_acc, "loss": corr_ce}

@@ -29,8 +29,8 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from lightning_canon.geometry.rotations import geodesic_deg
-from lightning_canon.geometry.vectors import normalize
 from lightning_canon.geometry.wahba import ransac_wahba, weighted_wahba
+from lightning_canon.losses.correspondence import SoftmaxSummary, softmax_summary
 
 __all__ = [
     "STRATEGIES",
@@ -91,21 +91,21 @@ def correspondence_statistics(
     cos_logits: Tensor,
     tau: float | Tensor,
     vertices: Tensor,
-    log_probs: Tensor | None = None,
-    probs: Tensor | None = None,
+    summary: SoftmaxSummary | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Matched directions and normalised entropies of the correspondence distributions.
 
     ``v_match = normalize(sum_m p_m normalize(V_m))`` and ``H(p) / log M`` with
-    ``p = softmax_m(cos / tau)``, computed in fp32.
+    ``p = softmax_m(cos / tau)``, computed in fp32
+    (:func:`~lightning_canon.losses.softmax_summary`).
 
     Args:
         cos_logits: (..., M, h, w) cosine logits.
         tau: softmax temperature.
         vertices: (M, 3) canonical-mesh vertices.
-        log_probs: ``log_softmax_m(cos / tau)`` in fp32 when the caller has it already (the
-            training step shares the one of its loss); computed here otherwise.
-        probs: its exponential, likewise (only read together with ``log_probs``).
+        summary: the :class:`~lightning_canon.losses.SoftmaxSummary` of the logits flattened to
+            (-1, M, h, w), with directions, when the caller has it already (the training step
+            shares the one of its loss); computed here otherwise.
 
     Returns:
         ``(v_match (..., h, w, 3), entropy (..., h, w))``.
@@ -113,24 +113,13 @@ def correspondence_statistics(
     M = vertices.shape[0]
     if cos_logits.shape[-3] != M:
         raise ValueError(f"cos_logits has {cos_logits.shape[-3]} vertices, the mesh has {M}")
-    for name, value in (("log_probs", log_probs), ("probs", probs)):
-        if value is not None and value.shape != cos_logits.shape:
-            raise ValueError(
-                f"{name} {tuple(value.shape)} and cos_logits {tuple(cos_logits.shape)} differ"
-            )
-    if log_probs is None:
-        log_p = torch.log_softmax(cos_logits.float() / tau, dim=-3)
-        p = log_p.exp()
-    else:
-        log_p = log_probs.detach().float()
-        p = log_p.exp() if probs is None else probs.detach().float()
-    h, w = cos_logits.shape[-2:]
-    entropy = -(p * log_p).sum(dim=-3) / math.log(M)  # (..., h, w)
-    directions = F.normalize(vertices.float(), dim=-1)  # (M, 3)
-    # (3, M) @ (..., M, h*w): a product over the vertex axis in place, without the permuted
-    # copy of p that an einsum to the pixel-major layout makes.
-    v_match = torch.matmul(directions.T, p.flatten(-2)).unflatten(-1, (h, w))  # (..., 3, h, w)
-    return normalize(v_match, dim=-3).movedim(-3, -1), entropy
+    lead, pixels = cos_logits.shape[:-3], cos_logits.shape[-2:]
+    if summary is None:
+        summary = softmax_summary(cos_logits.reshape(-1, M, *pixels), tau, vertices)
+    elif summary.direction is None or summary.entropy.numel() != math.prod(lead + pixels):
+        raise ValueError("summary must hold the directions of every pixel of cos_logits")
+    v_match = summary.direction.reshape(*lead, *pixels, 3)
+    return v_match, summary.entropy.reshape(*lead, *pixels)
 
 
 def aligned_cameras(R_cam_seq: Tensor, R_cube_seq: Tensor) -> Tensor:
@@ -219,8 +208,7 @@ class SequenceAligner:
         points_seq: Tensor,
         visible: Tensor,
         step: int = 0,
-        log_probs: Tensor | None = None,
-        probs: Tensor | None = None,
+        summary: SoftmaxSummary | None = None,
     ) -> AlignmentResult:
         """Align every sequence.
 
@@ -233,9 +221,8 @@ class SequenceAligner:
             visible: (G, K, h, w) bool, pixels where that render is visible AND the crop is
                 valid.
             step: training step (seeds the RANSAC draws; before ``start_step`` the identity).
-            log_probs: optional (G, K, M, h, w) ``log_softmax_m(cos / tau)`` already computed
-                by the caller (see :func:`correspondence_statistics`).
-            probs: optional (G, K, M, h, w) its exponential, likewise.
+            summary: optional softmax summary of the (G * K, M, h, w) logits, with directions,
+                already computed by the caller (see :func:`correspondence_statistics`).
 
         Returns:
             An :class:`AlignmentResult`.
@@ -250,9 +237,7 @@ class SequenceAligner:
             )
         device = cos_logits.device
         with torch.autocast(device_type=device.type, enabled=False):
-            v_match, entropy = correspondence_statistics(
-                cos_logits, tau, vertices, log_probs, probs
-            )
+            v_match, entropy = correspondence_statistics(cos_logits, tau, vertices, summary)
             weights = (1.0 - entropy).clamp_min(0.0).square() * visible.float()  # (G, K, h, w)
             src = F.normalize(points_seq.float(), dim=-1).reshape(G, K * h * w, 3)
             dst = v_match.reshape(G, K * h * w, 3)

@@ -37,16 +37,16 @@ from lightning_canon.geometry.pnp import (
 from lightning_canon.geometry.rasterize import rasterize, render_box
 from lightning_canon.geometry.rotations import project_to_so3
 from lightning_canon.losses import (
+    SoftmaxSummary,
     correspondence_loss,
     mask_loss,
     masked_image_mean,
-    tempered_softmax,
+    softmax_summary,
 )
 from lightning_canon.models.network import split_parameters
 from lightning_canon.training.alignment import (
     SequenceAligner,
     aligned_cameras,
-    correspondence_statistics,
     valid_on_grid,
 )
 from lightning_canon.training.callbacks import temperature_at
@@ -258,8 +258,7 @@ class CanonModule(LightningModule):
         self,
         batch: dict[str, Any],
         cos: Tensor,
-        log_probs: Tensor | None = None,
-        probs: Tensor | None = None,
+        summary: SoftmaxSummary | None = None,
     ):
         """Per-sequence alignment of a batch of groups from the network's cosine logits.
 
@@ -267,8 +266,8 @@ class CanonModule(LightningModule):
             batch: image (B, V, 3, H, W), valid (B, V, H, W) (optional), K, R_cam_seq,
                 t_cam_seq.
             cos: (B*V, M, h, w) cosine logits of the flattened views.
-            log_probs: their ``log_softmax_m(cos / tau)`` when already computed.
-            probs: its exponential, likewise.
+            summary: their softmax summary with directions
+                (:func:`~lightning_canon.losses.softmax_summary`) when already computed.
 
         Returns:
             ``(AlignmentResult, render under the SfM cameras, K_feat (B*V, 3, 3), valid on
@@ -296,8 +295,7 @@ class CanonModule(LightningModule):
                 seq.points.view(B, V, h, w, 3),
                 (seq.mask & valid).view(B, V, h, w),
                 step=self.alignment_step,
-                log_probs=None if log_probs is None else log_probs.view(B, V, M, h, w),
-                probs=None if probs is None else probs.view(B, V, M, h, w),
+                summary=summary,
             )
         return align, seq, K_feat, valid
 
@@ -320,10 +318,10 @@ class CanonModule(LightningModule):
         cos = out["cos_logits"]  # (B*V, M, h, w)
         h, w = cos.shape[-2:]
         with torch.no_grad(), torch.autocast(device_type=self.device.type, enabled=False):
-            # One log-softmax and its exponential, shared by the alignment and the loss (whose
-            # gradient is analytic: no graph through them).
-            log_p, p = tempered_softmax(cos.detach(), self.tau)
-            align, seq, K_feat, valid = self._align_groups(batch, cos, log_p, p)
+            # One summary of the softmax, shared by the alignment and the loss (whose gradient
+            # is analytic: no graph through it).
+            summary = softmax_summary(cos.detach(), self.tau, self.vertices)
+            align, seq, K_feat, valid = self._align_groups(batch, cos, summary)
             R_cam_seq = batch[schema.BATCH_R].float()  # (B, V, 3, 3)
             t = batch[schema.BATCH_T].flatten(0, 1).float()  # (B*V, 3)
             if self.aligner.keeps_identity(self.global_step):
@@ -335,7 +333,7 @@ class CanonModule(LightningModule):
             supervised = cube.mask & valid
             entropy, _ = masked_image_mean(align.entropy.flatten(0, 1), supervised)
         self.last_targets = {"labels": labels, "mask": supervised, "valid": valid}
-        corr = correspondence_loss(cos, labels, supervised, self.tau, log_probs=log_p, probs=p)
+        corr = correspondence_loss(cos, labels, supervised, self.tau, summary=summary)
         msk = mask_loss(
             out["mask_logits"],
             cube.mask,
@@ -422,12 +420,13 @@ class CanonModule(LightningModule):
             fg = torch.sigmoid(out["mask_logits"].float()) > self.hparams.mask_threshold
             if valid is not None:
                 fg = fg & valid_on_grid(valid, (h, w))
+            summary = softmax_summary(cos, self.tau)
             if readout == "argmax":
-                points3d = self.vertices[cos.argmax(dim=1)]  # (N, h, w, 3)
+                points3d = self.vertices[summary.argmax]  # (N, h, w, 3)
             else:
                 p = torch.softmax(cos / self.tau, dim=1)  # (N, M, h, w)
                 points3d = torch.einsum("nmhw,mc->nhwc", p, self.vertices)
-            _, entropy_map = correspondence_statistics(cos, self.tau, self.vertices)
+            entropy_map = summary.entropy
             used = fg.float()
             entropy = (entropy_map * used).flatten(1).sum(1) / used.flatten(1).sum(1).clamp_min(1)
             K_feat = feature_grid_intrinsics(K.float(), (H, W), (h, w))

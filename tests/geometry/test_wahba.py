@@ -9,11 +9,14 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from benchmarks.bench_wahba import ransac_wahba_loop
+from lightning_canon import kernels
 from lightning_canon.geometry.rotations import geodesic_deg, random_rotation
 from lightning_canon.geometry.wahba import (
+    _prepare_directions,
     _rotation_closed_form,
     _rotation_from_cross_covariance,
     _sample_by_weight,
+    _uniform_draws,
     kabsch,
     ransac_wahba,
     weighted_wahba,
@@ -324,3 +327,49 @@ def test_kabsch_recovers_a_rigid_motion_and_ignores_zero_weights():
     torch.testing.assert_close(fit.t, t, atol=1e-12, rtol=0)
     line = torch.linspace(0, 1, 5, dtype=torch.float64)[None, :, None] * torch.ones(1, 1, 3)
     assert not kabsch(line, line.double() + 1).ok.any()  # collinear: rotation not unique
+
+
+@pytest.mark.skipif(kernels.load() is None, reason="no C compiler: the kernels are not built")
+def test_ransac_compiled_on_the_cpu_equals_the_batched_torch_operations(monkeypatch):
+    src, dst, w, R = _problem(
+        6, 700, outlier_ratio=0.5, noise_deg=2.0, seed=13, dtype=torch.float32
+    )
+    w = w.clone()
+    w[0] = 0.0  # nothing at all
+    w[1, 3:] = 0.0  # three points: fewer than 4 per sample (not ok), more than 2 (ok)
+    w[2, 350:] = 0.0  # padding
+    src = src.clone()
+    src[3, 0, 1] = math.nan  # invalid input
+    for kwargs in ({}, {"iterations": 7, "sample_size": 2, "refine_steps": 0}):
+        fast = ransac_wahba(src, dst, w, generator=torch.Generator().manual_seed(6), **kwargs)
+        with monkeypatch.context() as patch:
+            patch.setattr(kernels, "available", lambda tensor: False)
+            slow = ransac_wahba(src, dst, w, generator=torch.Generator().manual_seed(6), **kwargs)
+        torch.testing.assert_close(fast.R, slow.R, atol=2e-5, rtol=0)
+        for name in ("ok", "converged", "inliers"):
+            assert torch.equal(getattr(fast, name), getattr(slow, name)), name
+        torch.testing.assert_close(fast.inlier_ratio, slow.inlier_ratio, atol=1e-5, rtol=0)
+        torch.testing.assert_close(fast.mean_cosine, slow.mean_cosine, atol=1e-5, rtol=0)
+    assert fast.ok.tolist() == [False, True, True, False, True, True]  # 3 points, 2 per sample
+    assert geodesic_deg(fast.R[4:].double(), R[4:].double()).max() < 1.0
+
+
+@pytest.mark.skipif(kernels.load() is None, reason="no C compiler: the kernels are not built")
+def test_compiled_direction_pairs_and_draws_equal_the_torch_ones():
+    src, dst, w, _ = _problem(5, 300, outlier_ratio=0.3, seed=14, dtype=torch.float32)
+    src, dst, w = src.clone() * 3.0, dst.clone(), w.clone()
+    src[0, 5] = 0.0  # a zero direction: dropped
+    w[0, 6] = 0.0
+    src[1, 7, 2] = math.inf  # invalid group
+    w[2, 9] = -1.0  # invalid group
+    dst[3, 11, 0] = math.nan  # an unused point may hold anything
+    w[3, 11] = 0.0
+    pairs, kept, valid = kernels.direction_pairs(src, dst, w)
+    ref_pairs, ref_kept, ref_valid = _prepare_directions(src, dst, w)
+    assert torch.equal(valid, ref_valid) and valid.tolist() == [True, False, False, True, True]
+    assert torch.equal(kept, ref_kept)
+    torch.testing.assert_close(pairs, ref_pairs, atol=1e-6, rtol=0)
+    generator = torch.Generator().manual_seed(7)
+    u = _uniform_draws(kept, 50, 4, generator)
+    ref = _sample_by_weight(kept, 50, 4, torch.Generator().manual_seed(7))
+    assert torch.equal(kernels.sample_by_weight(kept, u), ref)

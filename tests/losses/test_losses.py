@@ -4,9 +4,16 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 
-from lightning_canon.losses import boundary_band, correspondence_loss, mask_loss, mask_weights
+from lightning_canon.losses import (
+    boundary_band,
+    correspondence_loss,
+    mask_loss,
+    mask_weights,
+    softmax_summary,
+)
 
 
 def _one_hot_logits(target: torch.Tensor, M: int, high: float = 1.0, low: float = -1.0):
@@ -109,7 +116,7 @@ def test_mask_loss_perfect_prediction_and_invalid_pixels_ignored():
     assert mask_loss(on_band, m, valid)["mask_bce"] > mask_loss(off_band, m, valid)["mask_bce"]
 
 
-def test_ce_matches_torch_cross_entropy_and_accepts_shared_log_probs():
+def test_ce_matches_torch_cross_entropy_and_accepts_a_shared_summary():
     torch.manual_seed(1)
     M, B, h, w = 12, 3, 4, 5
     target = torch.randint(0, M, (B, h, w))
@@ -119,14 +126,10 @@ def test_ce_matches_torch_cross_entropy_and_accepts_shared_log_probs():
     reference = torch.nn.functional.cross_entropy(logits / tau, target)  # all pixels, equal count
     out = correspondence_loss(logits, target, mask, tau)
     assert torch.allclose(out["corr_ce"], reference, atol=1e-6)
-    shared = torch.log_softmax(logits / tau, dim=1)
-    again = correspondence_loss(logits, target, mask, tau, log_probs=shared)
+    shared = softmax_summary(logits, tau)
+    again = correspondence_loss(logits, target, mask, tau, summary=shared)
     assert torch.allclose(again["corr_ce"], reference, atol=1e-6)
     again["loss"].backward()
     assert logits.grad is not None and logits.grad.abs().sum() > 0
-    try:
-        correspondence_loss(logits, target, mask, tau, log_probs=shared[:, :-1])
-    except ValueError as exn:
-        assert "differ" in str(exn)
-    else:
-        raise AssertionError("a log_probs of another shape must be refused")
+    with pytest.raises(ValueError, match="summary is of shape"):
+        correspondence_loss(logits, target, mask, tau, summary=softmax_summary(logits[:2], tau))

@@ -9,6 +9,7 @@ from training_helpers import intrinsics, look_at_cameras
 from lightning_canon.geometry.mesh import cube_mesh, nearest_vertex, sphere_mesh
 from lightning_canon.geometry.rasterize import rasterize
 from lightning_canon.geometry.rotations import geodesic_deg, random_rotation
+from lightning_canon.losses import softmax_summary
 from lightning_canon.training.alignment import (
     SequenceAligner,
     aligned_cameras,
@@ -131,14 +132,15 @@ def test_statistics_and_valid_grid():
     assert grid[0, :, 0].all() and not grid[0, :, 1].any()
 
 
-def test_shared_log_probs_give_the_same_alignment():
+def test_a_shared_summary_gives_the_same_alignment():
     p = _planted_problem(G=2, V=2)
     aligner = SequenceAligner("ransac", seed=5)
     args = (p["mesh"].vertices, p["points_seq"], p["visible"])
     a = aligner(p["cos"], 0.05, *args, step=3)
-    log_p = torch.log_softmax(p["cos"].float() / 0.05, dim=-3).requires_grad_()
-    b = aligner(p["cos"], 0.05, *args, step=3, log_probs=log_p)
-    assert torch.allclose(a.R_cube_seq, b.R_cube_seq, atol=1e-6)
-    assert torch.allclose(a.entropy, b.entropy, atol=1e-6)
-    with pytest.raises(ValueError, match="differ"):
-        correspondence_statistics(p["cos"], 0.05, p["mesh"].vertices, log_probs=log_p[..., :1])
+    summary = softmax_summary(p["cos"].flatten(0, 1), 0.05, p["mesh"].vertices)
+    b = aligner(p["cos"], 0.05, *args, step=3, summary=summary)
+    assert torch.equal(a.R_cube_seq, b.R_cube_seq) and torch.equal(a.entropy, b.entropy)
+    with pytest.raises(ValueError, match="directions of every pixel"):
+        correspondence_statistics(
+            p["cos"], 0.05, p["mesh"].vertices, softmax_summary(p["cos"].flatten(0, 1), 0.05)
+        )

@@ -1,5 +1,5 @@
-"""``correspondence_statistics`` (a (3, M) product over the vertex axis in place) equals the
-plain per-pixel formulas ``normalize(sum_m p_m normalize(V_m))`` and ``H(p) / log M``."""
+"""``correspondence_statistics`` (from the softmax summary: compiled on the CPU) equals the plain
+per-pixel formulas ``normalize(sum_m p_m normalize(V_m))`` and ``H(p) / log M``."""
 
 import math
 
@@ -7,6 +7,7 @@ import torch
 import torch.nn.functional as F
 
 from lightning_canon.geometry.mesh import cube_mesh
+from lightning_canon.losses import softmax_summary
 from lightning_canon.training.alignment import correspondence_statistics
 
 
@@ -19,8 +20,8 @@ def test_statistics_equal_the_pixel_major_formulas():
     p = torch.softmax(cos / tau, dim=-3)
     ref_match = F.normalize(torch.einsum("...mhw,mc->...hwc", p, F.normalize(V, dim=-1)), dim=-1)
     ref_entropy = -(p * torch.log(p)).sum(dim=-3) / math.log(M)
-    log_p = torch.log_softmax(cos / tau, dim=-3)
-    for kwargs in ({}, {"log_probs": log_p}, {"log_probs": log_p, "probs": log_p.exp()}):
+    shared = softmax_summary(cos.flatten(0, 1), tau, V)
+    for kwargs in ({}, {"summary": shared}):
         v_match, entropy = correspondence_statistics(cos, tau, V, **kwargs)
         assert v_match.shape == (2, 3, 4, 5, 3) and entropy.shape == (2, 3, 4, 5)
         torch.testing.assert_close(v_match, ref_match, rtol=1e-5, atol=1e-6)
