@@ -79,7 +79,8 @@ def bench_loader(
     iterator = iter(dm.train_dataloader())
     for _ in range(warmup):
         next(iterator)
-    pids = [os.getpid()] + [w.pid for w in getattr(iterator, "_workers", [])]
+    source = getattr(iterator, "source", iterator)  # PrefetchingDataLoader: the inner iterator
+    pids = [os.getpid()] + [w.pid for w in getattr(source, "_workers", [])]
     cpu_start = _cpu_seconds(pids)
     start = time.perf_counter()
     groups = 0

@@ -42,6 +42,7 @@ from lightning_canon.data.augment import (
     sample_crop_params,
 )
 from lightning_canon.data.crops import crop_group, deterministic_params, stratified_view_indices
+from lightning_canon.data.loader import PrefetchingDataLoader
 from lightning_canon.data.manifest import ManifestError, check_shards
 from lightning_canon.data.pipeline import (
     Example,
@@ -560,7 +561,7 @@ class SequenceGroupDataModule(L.LightningDataModule):
     def _loader(self, stream: GroupStream, persistent: bool) -> DataLoader:
         if self.num_workers > 0:
             single_threaded_opencv()
-        return DataLoader(
+        return PrefetchingDataLoader(
             stream,
             batch_size=None,  # the stream collates in the workers
             num_workers=self.num_workers,

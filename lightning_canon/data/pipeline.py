@@ -64,6 +64,7 @@ from torch.utils.data import IterableDataset
 
 from lightning_canon.data import schema, storage
 from lightning_canon.data.manifest import ManifestWarning, check_shards
+from lightning_canon.data.tar_stream import tar_file_expander
 
 if TYPE_CHECKING:
     from lightning_canon.data.augment import SharedStep
@@ -477,10 +478,11 @@ class GroupStream(IterableDataset):
         return self.with_ground_truth or not name.endswith("." + schema.GROUND_TRUTH)
 
     def _raw_samples(self, urls: Iterator[dict]) -> Iterator[dict]:
-        # As wds.tarfile_samples, but keeping the case of member names: the schema's "K.npy" and
-        # "R_cam_seq.npy" would otherwise become "k.npy" and "r_cam_seq.npy".
+        # As wds.tarfile_samples, but keeping the case of member names (the schema's "K.npy" and
+        # "R_cam_seq.npy" would otherwise become "k.npy" and "r_cam_seq.npy"), and reading the
+        # tar headers with the lighter reader of lightning_canon.data.tar_stream.
         streams = _open_shards(urls, handler=self._tar_handler)
-        files = wds.tariterators.tar_file_expander(
+        files = tar_file_expander(
             streams, handler=self._tar_handler, select_files=self._select_member
         )
         return wds.tariterators.group_by_keys(files, lcase=False, handler=self._tar_handler)
