@@ -252,7 +252,7 @@ def step_parts(
     t = batch[schema.BATCH_T].flatten(0, 1).float()
     seq = module._render(K_feat, R_cam_seq.flatten(0, 1), t, (h, w))
     # The step computes one softmax summary, for the loss (timed there) and the alignment.
-    summary = softmax_summary(cos, module.tau, module.vertices)
+    summary = softmax_summary(cos, module.tau, module.vertices, argmax=False)
 
     def alignment():
         # A step past the aligner's start_step: the steady state, RANSAC included.
@@ -281,7 +281,7 @@ def step_parts(
         supervised = cube.mask & valid
         cos_leaf = cos.detach().requires_grad_()
         mask_leaf = out["mask_logits"].detach().requires_grad_()
-        shared = softmax_summary(cos_leaf, module.tau, module.vertices)
+        shared = softmax_summary(cos_leaf, module.tau, module.vertices, argmax=False)
         corr = correspondence_loss(cos_leaf, labels, supervised, module.tau, summary=shared)
         msk = mask_loss(
             mask_leaf,

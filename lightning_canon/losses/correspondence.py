@@ -62,7 +62,9 @@ class SoftmaxSummary(NamedTuple):
         log_norm2: (B, h, w) float32 ``log2 sum_m 2^((cos_m - max_logit) log2(e) / tau)``, so
             that ``log p_m = (cos_m - max_logit) / tau - log_norm2 ln 2``.
         entropy: (B, h, w) float32 ``H(p) / log M``.
-        argmax: (B, h, w) int64 first vertex with the largest logit.
+        argmax: (B, h, w) int64 first vertex with the largest logit, or None where the torch
+            path was not asked for it (an index reduction over the vertex axis is slow on
+            the CPU; the loss then tests the labels against the logits directly).
         direction: (B, h, w, 3) float32 ``normalize(sum_m p_m normalize(V_m))`` when vertices
             were given, else None.
         probs: (B, M, h, w) float32 ``p`` (torch path), or None (compiled path).
@@ -71,28 +73,37 @@ class SoftmaxSummary(NamedTuple):
     max_logit: Tensor
     log_norm2: Tensor
     entropy: Tensor
-    argmax: Tensor
+    argmax: Tensor | None
     direction: Tensor | None
     probs: Tensor | None = None
 
 
-def _first_argmax(x: Tensor, max_x: Tensor) -> Tensor:
-    """``x.argmax(dim=1)`` from its maximum, by an ``amax`` over descending vertex ranks.
+def _argmax_is_target(logits: Tensor, target: Tensor) -> Tensor:
+    """``logits.argmax(dim=1) == target`` per pixel, the first maximum winning as in argmax.
 
-    On CPU a reduction to indices over the strided vertex axis costs several passes; the first
-    vertex reaching the maximum is the one of highest rank ``M - m`` among those equal to it
-    (exact in float32 up to 2^24 vertices). A pixel without any (a NaN) gets vertex 0.
+    On CPU a reduction to indices over the vertex axis costs several passes; here the target
+    is the argmax exactly when it beats every other logit (the max over the logits with the
+    target's entry set to -inf, one copy and one ``amax``). Pixels where another logit equals
+    the target's (or anything is not finite) are decided by ``argmax`` over their own logits.
     """
-    M = x.shape[1]
-    shape = (1, M) + (1,) * (x.ndim - 2)
-    rank = torch.arange(M, 0, -1, dtype=torch.float32, device=x.device).view(shape)
-    best = torch.where(x == max_x.unsqueeze(1), rank, 0.0).amax(dim=1)
-    return torch.where(best > 0, M - best, 0.0).long()
+    if logits.device.type != "cpu":
+        return logits.argmax(dim=1) == target
+    at_target = logits.gather(1, target[:, None])  # (B, 1, h, w)
+    others = logits.scatter(1, target[:, None], -torch.inf).amax(dim=1)  # (B, h, w)
+    hit = others < at_target[:, 0]
+    unsure = (others == at_target[:, 0]) | ~torch.isfinite(others + at_target[:, 0])
+    b, i, j = unsure.nonzero(as_tuple=True)
+    if b.numel() > 0:
+        hit[b, i, j] = logits[b, :, i, j].argmax(dim=-1) == target[b, i, j]
+    return hit
 
 
 @torch.no_grad()
 def softmax_summary(
-    cos_logits: Tensor, tau: float | Tensor, vertices: Tensor | None = None
+    cos_logits: Tensor,
+    tau: float | Tensor,
+    vertices: Tensor | None = None,
+    argmax: bool = True,
 ) -> SoftmaxSummary:
     """The :class:`SoftmaxSummary` of ``softmax_m(cos / tau)`` over dim 1, in float32, no graph.
 
@@ -104,6 +115,7 @@ def softmax_summary(
         cos_logits: (B, M, ...) logits.
         tau: softmax temperature.
         vertices: optional (M, 3) mesh vertices, for the expected direction.
+        argmax: compute the argmax vertex on the torch path too (the kernels always do).
 
     Returns:
         A :class:`SoftmaxSummary` whose tensors have shape (B, ...).
@@ -120,12 +132,12 @@ def softmax_summary(
         directions = torch.nn.functional.normalize(vertices.float(), dim=-1)
     tau_f = _kernel_tau(cos_logits, tau)
     if tau_f is not None:
-        max_logit, argmax, log_norm2, entropy, direction = kernels.softmax_summary(
+        max_logit, index, log_norm2, entropy, direction = kernels.softmax_summary(
             cos_logits, _LOG2_E / tau_f, directions
         )
         if direction is not None:
             direction = normalize(direction)
-        return SoftmaxSummary(max_logit, log_norm2, entropy, argmax, direction)
+        return SoftmaxSummary(max_logit, log_norm2, entropy, index, direction)
     x = cos_logits.detach().float()
     max_logit = x.amax(dim=1)
     y = (x - max_logit[:, None]) * (_LOG2_E / tau)  # base-2 logits minus their maximum
@@ -139,8 +151,8 @@ def softmax_summary(
         # (3, M) @ (B, M, pixels): a product over the vertex axis in place.
         d = torch.matmul(directions.T.to(p.device), p.flatten(2)).unflatten(-1, p.shape[2:])
         direction = normalize(d, dim=1).movedim(1, -1)
-    argmax = _first_argmax(x, max_logit) if x.device.type == "cpu" else x.argmax(dim=1)
-    return SoftmaxSummary(max_logit, log_norm2, entropy, argmax, direction, p)
+    index = x.argmax(dim=1) if argmax else None
+    return SoftmaxSummary(max_logit, log_norm2, entropy, index, direction, p)
 
 
 class _TemperedCrossEntropy(torch.autograd.Function):
@@ -216,7 +228,7 @@ def correspondence_loss(
             f"target and mask must be {(B, h, w)}, got {tuple(target.shape)}, {tuple(mask.shape)}"
         )
     if summary is None:
-        summary = softmax_summary(cos_logits, tau)
+        summary = softmax_summary(cos_logits, tau, argmax=False)
     elif summary.max_logit.shape != (B, h, w):
         raise ValueError(
             f"summary is of shape {tuple(summary.max_logit.shape)}, the logits' pixels {(B, h, w)}"
@@ -238,6 +250,9 @@ def correspondence_loss(
         tau.detach() if isinstance(tau, Tensor) else tau,
     )
     with torch.no_grad():
-        hit = (summary.argmax == safe_target).float()  # (B, h, w)
+        if summary.argmax is not None:
+            hit = (summary.argmax == safe_target).float()  # (B, h, w)
+        else:
+            hit = _argmax_is_target(cos_logits.detach().float(), safe_target).float()
         label_acc, _ = masked_image_mean(hit, mask)
     return {"corr_ce": corr_ce, "label_acc": label_acc, "loss": corr_ce}

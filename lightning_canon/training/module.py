@@ -320,7 +320,7 @@ class CanonModule(LightningModule):
         with torch.no_grad(), torch.autocast(device_type=self.device.type, enabled=False):
             # One summary of the softmax, shared by the alignment and the loss (whose gradient
             # is analytic: no graph through it).
-            summary = softmax_summary(cos.detach(), self.tau, self.vertices)
+            summary = softmax_summary(cos.detach(), self.tau, self.vertices, argmax=False)
             align, seq, K_feat, valid = self._align_groups(batch, cos, summary)
             R_cam_seq = batch[schema.BATCH_R].float()  # (B, V, 3, 3)
             t = batch[schema.BATCH_T].flatten(0, 1).float()  # (B*V, 3)
