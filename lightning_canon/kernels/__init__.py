@@ -151,6 +151,15 @@ def _suffix(logits: Tensor) -> str:
     return "f32" if logits.dtype == torch.float32 else "bf16"
 
 
+def _float32_cpu(name: str, tensor: Tensor, shape: tuple[int, ...]) -> Tensor:
+    if tensor.shape != shape or tensor.dtype != torch.float32 or tensor.device.type != "cpu":
+        raise ValueError(
+            f"{name} must be a {shape} float32 CPU tensor, got {tuple(tensor.shape)} "
+            f"{tensor.dtype} on {tensor.device}"
+        )
+    return tensor.detach().contiguous()
+
+
 def _per_pixel(logits: Tensor, dtype: torch.dtype, **tensors: Tensor) -> list[Tensor]:
     """``tensors`` as contiguous CPU tensors of ``dtype``, each with one entry per pixel."""
     pixels = logits.shape[:1] + logits.shape[2:]
@@ -296,18 +305,16 @@ def ransac_wahba_groups(
         ``(R (G, 3, 3), ok, inliers (G, N), inlier_ratio, mean_cosine, converged)``, the
         fields of ``RansacWahbaResult``.
     """
-    G, nine, N = pairs.shape
-    if nine != 9 or pairs.dtype != torch.float32 or pairs.device.type != "cpu":
-        raise ValueError(f"pairs must be (G, 9, N) float32 on the CPU, got {tuple(pairs.shape)}")
-    if weights.shape != (G, N) or valid.shape != (G,) or index.ndim != 3 or len(index) != G:
-        raise ValueError("weights (G, N), valid (G,) and index (G, I, S) must match pairs")
+    G, N = (pairs.shape[0], pairs.shape[-1]) if pairs.ndim == 3 else (-1, -1)
+    x = _float32_cpu("pairs", pairs, (G, 9, N))
+    w = _float32_cpu("weights", weights, (G, N))
+    if valid.shape != (G,) or index.ndim != 3 or len(index) != G:
+        raise ValueError("valid (G,) and index (G, I, S) must match pairs")
     I, S = index.shape[1:]
     idx = index.detach().to(torch.int64).contiguous()
     if idx.numel() and (int(idx.min()) < 0 or int(idx.max()) >= N):
         raise ValueError(f"index must lie in [0, {N})")
     lib = load()
-    x = pairs.detach().contiguous()
-    w = weights.detach().float().contiguous()
     ok_in = valid.detach().to(torch.uint8).contiguous()
     R = torch.empty(G, 3, 3)
     ok, converged = torch.empty(G, dtype=torch.uint8), torch.empty(G, dtype=torch.uint8)
@@ -326,15 +333,6 @@ def ransac_wahba_groups(
         *(t.data_ptr() for t in (R, ok, inliers, ratio, mean_cos, converged, work_cos, work_set)),
     )
     return R, ok.bool(), inliers.bool(), ratio, mean_cos, converged.bool()
-
-
-def _float32_cpu(name: str, tensor: Tensor, shape: tuple[int, ...]) -> Tensor:
-    if tensor.shape != shape or tensor.dtype != torch.float32 or tensor.device.type != "cpu":
-        raise ValueError(
-            f"{name} must be a {shape} float32 CPU tensor, got {tuple(tensor.shape)} "
-            f"{tensor.dtype} on {tensor.device}"
-        )
-    return tensor.detach().contiguous()
 
 
 def direction_pairs(src: Tensor, dst: Tensor, weights: Tensor) -> tuple[Tensor, Tensor, Tensor]:
