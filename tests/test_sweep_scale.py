@@ -48,7 +48,12 @@ def test_scale_rows_train_on_the_first_categories_and_single_rows_on_one():
     assert study["train_categories"] == list(TRAINING)  # the full row, in the world's order
     # The curriculum: the first 10 categories, then 16, then all; rows of at most 10 are
     # unchanged by it.
-    assert study["category_schedule"] == [[0, 10], [1600, 16], [2200, None]]
+    assert study["category_schedule"] == [[0, 10], [2300, 16], [3150, None]]
+    # The in-training frame check runs at the last step, whose checkpoint is evaluated.
+    config = sweep._load_yaml(REPO / BASE)
+    steps_per_epoch = study["epoch_groups"] // study["groups_per_batch"]
+    trainer = config["trainer"]
+    assert trainer["check_val_every_n_epoch"] * steps_per_epoch == trainer["max_steps"]
 
 
 def test_dry_run_lists_the_scale_and_control_rows(tmp_path, monkeypatch, capsys):
