@@ -239,17 +239,18 @@ def softmax_ce_grad(
     N, M = logits.shape[:2]
     x = logits.detach().contiguous()
     grad = torch.empty_like(x)
-    args = _per_pixel(x, torch.float32, max_logit=max_logit, log_norm2=log_norm2, coef=coef)
+    top, norm, cf = _per_pixel(
+        x, torch.float32, max_logit=max_logit, log_norm2=log_norm2, coef=coef
+    )
     (tgt,) = _per_pixel(x, torch.int64, target=target)
-    cf = args.pop()
     getattr(lib, f"softmax_ce_grad_{suffix}")(
         x.data_ptr(),
         N,
         M,
         math.prod(x.shape[2:]),
         float(scale2),
-        args[0].data_ptr(),
-        args[1].data_ptr(),
+        top.data_ptr(),
+        norm.data_ptr(),
         tgt.data_ptr(),
         cf.data_ptr(),
         grad.data_ptr(),
